@@ -1,0 +1,55 @@
+"""Builder registry. A builder sees only primitive boxes and centroids (Geometry) and
+returns a RawTree; the shared finalize turns every raw tree into the canonical BVH.
+
+Each builder registers its own options with their defaults; build() rejects unknown
+options by name."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+
+@dataclass(frozen=True)
+class LeafPolicy:
+    leaf_size: int = 4        # a node of at most this many primitives is always a leaf
+    max_leaf_size: int = 8    # cost-based termination never makes a leaf larger than this
+
+
+@dataclass
+class RawTree:
+    raw: object              # uint2[n_raw] device buffer (kernels/bvh.h RAW_LEAF encoding)
+    n_raw: int
+    prim_order: object       # uint[n]: leaf primitive ranges index into this order
+    sah_collapse: bool       # finalize collapses subtrees into leaves where the SAH says so
+    stages: tuple = ()       # stage names this builder reports, in order, for display
+
+
+@dataclass(frozen=True)
+class Builder:
+    name: str
+    build: Callable          # (geom, policy, cost, timer, **options) -> RawTree
+    defaults: dict           # option -> default
+    doc: str
+
+
+BUILDERS: dict[str, Builder] = {}
+
+
+def register(name: str, doc: str, **defaults):
+    def deco(fn):
+        BUILDERS[name] = Builder(name, fn, defaults, doc)
+        return fn
+    return deco
+
+
+def methods() -> list[str]:
+    return list(BUILDERS)
+
+
+def get_builder(method: str) -> Builder:
+    if method not in BUILDERS:
+        raise ValueError(f"method: unknown builder {method!r}; choose one of {', '.join(BUILDERS)}")
+    return BUILDERS[method]
+
+
+from . import midpoint  # noqa: E402,F401  (registers)

@@ -1,0 +1,304 @@
+"""BVH: the canonical binary tree (NODE_DTYPE nodes + prim_ids), its checks, metrics,
+queries and file format; build() runs geometry -> builder -> finalize on a device."""
+from __future__ import annotations
+
+import json
+import pathlib
+import time
+
+import numpy as np
+
+from . import traverse
+from .builders import LeafPolicy, get_builder
+from .cost import CostModel, box_areas, sah_cost
+from .device import Timer, get_device
+from .finalize import NODE_DTYPE, finalize
+from .geometry import upload
+from .mesh import Mesh, as_mesh
+
+FILE_FORMAT = "bvhcl-bvh"
+FILE_VERSION = 1
+
+
+class InvalidBVH(Exception):
+    """A tree breaks the node contract; the message names the first broken node."""
+
+
+class BVH:
+    """Binary BVH over a mesh. ``nodes`` (NODE_DTYPE) and ``prim_ids`` follow the data
+    contract in DESIGN.md; ``timings`` holds per-stage device seconds (compile excluded,
+    which is ``compile_seconds``)."""
+
+    def __init__(self, mesh: Mesh, nodes, prim_ids, depth: int, method: str, options: dict,
+                 cost: CostModel, policy: LeafPolicy, timings=None, compile_seconds=0.0,
+                 device=None, buffers=None):
+        self.mesh = mesh
+        self.nodes = nodes
+        self.prim_ids = prim_ids
+        self.depth = int(depth)
+        self.method = method
+        self.options = dict(options)
+        self.cost = cost
+        self.policy = policy
+        self.timings = dict(timings or {})
+        self.compile_seconds = compile_seconds
+        self._device = device
+        self._buffers = buffers      # (nodes, tris, prim_ids) on self._device
+
+    def __repr__(self):
+        return (f"<bvhcl.BVH {self.method}: {len(self.prim_ids)} prims, {len(self.nodes)} nodes, "
+                f"depth {self.depth}>")
+
+    # --- device buffers ------------------------------------------------------------
+    def _device_buffers(self, device=None):
+        dev = get_device(device) if device is not None else (self._device or get_device())
+        if self._buffers is None or dev is not self._device:
+            tris = self.mesh.vertices[self.mesh.faces[self.prim_ids]] if len(self.prim_ids) else \
+                np.zeros((0, 3, 3), np.float32)
+            tris4 = np.zeros((len(tris), 3, 4), np.float32)
+            tris4[..., :3] = tris
+            self._buffers = (dev.to_device(self.nodes), dev.to_device(tris4),
+                             dev.to_device(self.prim_ids))
+            self._device = dev
+        return dev, self._buffers
+
+    # --- queries -------------------------------------------------------------------
+    def intersect(self, origins, directions, tmin=0.0, tmax=np.inf, *, uv=True,
+                  return_steps=False, device=None) -> traverse.Hits:
+        """Closest hit per ray. origins, directions: (n, 3) (or (3,), broadcast); t is in
+        units of |direction|; tmin/tmax scalars or (n,) arrays; hits with tmin <= t < tmax.
+        uv=False skips barycentrics (zeros); return_steps adds per-ray step counts."""
+        dev, (nb, tb, pb) = self._device_buffers(device)
+        t, prim, u, v, steps = traverse.trace(dev, nb, len(self.nodes), tb, pb, self.depth,
+                                              origins, directions, tmin, tmax,
+                                              want_uv=uv, count_steps=return_steps)
+        return traverse.Hits(t, prim, u, v, steps)
+
+    def occluded(self, origins, directions, tmin=0.0, tmax=np.inf, *, device=None) -> np.ndarray:
+        """True where any triangle is hit with tmin <= t < tmax (stops at the first)."""
+        dev, (nb, tb, pb) = self._device_buffers(device)
+        _, hit, _, _, _ = traverse.trace(dev, nb, len(self.nodes), tb, pb, self.depth,
+                                         origins, directions, tmin, tmax, any_hit=True)
+        return hit.astype(bool)
+
+    # --- checks and metrics ----------------------------------------------------------
+    def validate(self) -> "BVH":
+        """Checks the node contract; raises InvalidBVH naming the first broken node."""
+        validate_tree(self.nodes, self.prim_ids, self.mesh)
+        return self
+
+    def stats(self) -> dict:
+        nodes = self.nodes
+        count = nodes["count"]
+        leaves = count > 0
+        depth = node_depths(nodes)
+        degenerate = int(self.mesh.degenerate_mask().sum()) if self.mesh.n_faces else 0
+        sizes, freq = np.unique(count[leaves], return_counts=True)
+        nbytes = nodes.nbytes + self.prim_ids.nbytes + 48 * len(self.prim_ids)
+        return {
+            "method": self.method,
+            "prims": int(len(self.prim_ids)),
+            "sah": sah_cost(nodes["lo"], nodes["hi"], count, self.cost),
+            "depth_max": int(depth.max()) if len(nodes) else 0,
+            "depth_mean": float(depth[leaves].mean()) if leaves.any() else 0.0,
+            "nodes": int(len(nodes)),
+            "inner": int((~leaves).sum()),
+            "leaves": int(leaves.sum()),
+            "leaf_size_max": int(count.max()) if len(nodes) else 0,
+            "leaf_size_mean": float(count[leaves].mean()) if leaves.any() else 0.0,
+            "leaf_size_hist": {int(s): int(c) for s, c in zip(sizes, freq)},
+            "degenerate_prims": degenerate,
+            "bytes": int(nbytes),
+            "traversal_cost": self.cost.traversal_cost,
+            "intersection_cost": self.cost.intersection_cost,
+        }
+
+    # --- files -----------------------------------------------------------------------
+    def save(self, path):
+        """Writes an .npz (versioned); bvhcl.load() reads it back."""
+        meta = {"format": FILE_FORMAT, "version": FILE_VERSION, "method": self.method,
+                "options": self.options, "depth": self.depth,
+                "traversal_cost": self.cost.traversal_cost,
+                "intersection_cost": self.cost.intersection_cost,
+                "leaf_size": self.policy.leaf_size, "max_leaf_size": self.policy.max_leaf_size}
+        with open(path, "wb") as f:
+            np.savez(f, meta=np.array(json.dumps(meta)), nodes=self.nodes, prim_ids=self.prim_ids,
+                     vertices=self.mesh.vertices, faces=self.mesh.faces)
+
+
+def load(path, device=None) -> BVH:
+    """Reads a file written by BVH.save; ValueError for anything it does not understand."""
+    path = pathlib.Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except Exception as e:
+        raise ValueError(f"{path}: not a readable bvhcl .npz file ({type(e).__name__}: {e})") from None
+    try:
+        meta = json.loads(str(data["meta"]))
+    except (KeyError, ValueError):
+        raise ValueError(f"{path}: no bvhcl metadata (not written by BVH.save)") from None
+    if meta.get("format") != FILE_FORMAT:
+        raise ValueError(f"{path}: format {meta.get('format')!r} is not {FILE_FORMAT!r}")
+    if meta.get("version") != FILE_VERSION:
+        raise ValueError(f"{path}: file version {meta.get('version')!r}; this bvhcl reads "
+                         f"version {FILE_VERSION}")
+    for key, dtype in (("nodes", NODE_DTYPE), ("prim_ids", np.uint32)):
+        if key not in data:
+            raise ValueError(f"{path}: missing array {key!r}")
+        if data[key].dtype != dtype or data[key].ndim != 1:
+            raise ValueError(f"{path}: array {key!r} has dtype {data[key].dtype} shape "
+                             f"{data[key].shape}, expected 1-d {np.dtype(dtype)}")
+    if "vertices" not in data or "faces" not in data:
+        raise ValueError(f"{path}: missing the mesh arrays")
+    try:
+        mesh = Mesh(data["vertices"], data["faces"])
+        bvh = BVH(mesh, data["nodes"], data["prim_ids"], int(meta["depth"]), meta["method"],
+                  meta.get("options", {}),
+                  CostModel(meta["traversal_cost"], meta["intersection_cost"]),
+                  LeafPolicy(meta["leaf_size"], meta["max_leaf_size"]),
+                  device=get_device(device) if device is not None else None)
+        bvh.validate()
+        if node_depths(bvh.nodes).max(initial=0) != bvh.depth:
+            raise InvalidBVH("recorded depth does not match the tree")
+    except (InvalidBVH, KeyError, ValueError, TypeError) as e:
+        raise ValueError(f"{path}: corrupt bvhcl file: {e}") from None
+    return bvh
+
+
+def node_depths(nodes) -> np.ndarray:
+    """Depth of every node (root 0), one numpy pass per level."""
+    n = len(nodes)
+    depth = np.zeros(n, np.int64)
+    if n == 0:
+        return depth
+    frontier = np.array([0])
+    d = 0
+    while len(frontier):
+        depth[frontier] = d
+        inner = frontier[nodes["count"][frontier] == 0]
+        first = nodes["first"][inner].astype(np.int64)
+        frontier = np.concatenate([first, first + 1])
+        d += 1
+        if d > n:
+            raise InvalidBVH("node graph has a cycle")
+    return depth
+
+
+def validate_tree(nodes, prim_ids, mesh: Mesh):
+    """The node contract, checked with numpy; raises InvalidBVH at the first broken node."""
+    F = mesh.n_faces
+    n = len(nodes)
+    if nodes.dtype != NODE_DTYPE:
+        raise InvalidBVH(f"nodes have dtype {nodes.dtype}, expected NODE_DTYPE")
+    if len(prim_ids) != F:
+        raise InvalidBVH(f"prim_ids has {len(prim_ids)} entries for {F} faces")
+    if F == 0:
+        if n:
+            raise InvalidBVH("an empty mesh must have no nodes")
+        return
+    if n == 0:
+        raise InvalidBVH("no nodes for a non-empty mesh")
+    first = nodes["first"].astype(np.int64)
+    count = nodes["count"].astype(np.int64)
+    idx = np.arange(n)
+    inner = count == 0
+
+    def fail(mask, what):
+        bad = np.flatnonzero(mask)
+        if len(bad):
+            k = int(bad[0])
+            raise InvalidBVH(f"node {k}: {what} (first={first[k]}, count={count[k]}; "
+                             f"{len(bad)} nodes affected)")
+
+    fail(inner & (first <= idx), "child index not greater than the node's own")
+    fail(inner & (first + 1 >= n), "child index past the last node")
+    fail(~inner & (first + count > F), "leaf primitive range past the end of prim_ids")
+    parents = np.zeros(n, np.int64)
+    np.add.at(parents, first[inner], 1)
+    np.add.at(parents, first[inner] + 1, 1)
+    fail(parents[1:] != 1, "not referenced by exactly one parent") if n > 1 else None
+    if n > 1 and parents[0]:
+        raise InvalidBVH("node 0: the root is some node's child")
+    fail(np.isnan(nodes["lo"]).any(1) | np.isnan(nodes["hi"]).any(1), "NaN in bounds")
+    # every primitive slot covered by exactly one leaf, and prim_ids a permutation
+    cover = np.zeros(F + 1, np.int64)
+    np.add.at(cover, first[~inner], 1)
+    np.add.at(cover, first[~inner] + count[~inner], -1)
+    cover = np.cumsum(cover)[:F]
+    if (cover != 1).any():
+        s = int(np.flatnonzero(cover != 1)[0])
+        owners = np.flatnonzero(~inner & (first <= s) & (s < first + count))
+        k = int(owners[0]) if len(owners) else int(np.flatnonzero(~inner)[0])
+        raise InvalidBVH(f"node {k}: primitive slot {s} is covered by {cover[s]} leaves")
+    seen = np.bincount(prim_ids.astype(np.int64), minlength=F)
+    if len(seen) > F or (seen != 1).any():
+        f = int(np.flatnonzero(seen != 1)[0])
+        raise InvalidBVH(f"prim_ids: face {f} appears {seen[f]} times")
+    # exact containment: leaves hold their triangles' vertices, parents their children
+    tri = mesh.vertices[mesh.faces[prim_ids]]
+    tlo, thi = tri.min(axis=1), tri.max(axis=1)
+    leaf = np.flatnonzero(~inner)
+    order = np.argsort(first[leaf], kind="stable")
+    leaf = leaf[order]
+    starts = first[leaf]
+    llo = np.minimum.reduceat(tlo, starts, axis=0)
+    lhi = np.maximum.reduceat(thi, starts, axis=0)
+    bad = (nodes["lo"][leaf] > llo).any(1) | (nodes["hi"][leaf] < lhi).any(1)
+    if bad.any():
+        k = int(leaf[np.flatnonzero(bad)].min())
+        raise InvalidBVH(f"node {k}: leaf box does not contain its triangles")
+    par = np.flatnonzero(inner)
+    for c in (first[par], first[par] + 1):
+        bad = (nodes["lo"][par] > nodes["lo"][c]).any(1) | (nodes["hi"][par] < nodes["hi"][c]).any(1)
+        if bad.any():
+            k = int(par[np.flatnonzero(bad)].min())
+            raise InvalidBVH(f"node {k}: box does not contain its child's box")
+    return
+
+
+def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
+          max_leaf_size: int | None = None, traversal_cost: float = 1.0,
+          intersection_cost: float = 1.0, **options) -> BVH:
+    """Builds a BVH on an OpenCL device.
+
+    mesh: a Mesh, (vertices, faces), an (n, 3, 3) array, a trimesh.Trimesh or a path.
+    method: a registered builder (bvhcl.methods()). leaf_size (4): nodes with at most
+    this many primitives become leaves. max_leaf_size (default max(8, leaf_size)): the
+    largest leaf that SAH termination or collapse may make. traversal_cost (1.0),
+    intersection_cost (1.0): the SAH cost model. Other keyword options go to the builder."""
+    mesh = as_mesh(mesh)
+    builder = get_builder(method)
+    unknown = set(options) - set(builder.defaults)
+    if unknown:
+        known = ", ".join(builder.defaults) or "none"
+        raise ValueError(f"method {method!r}: unknown option(s) {', '.join(sorted(unknown))} "
+                         f"(its options: {known})")
+    opts = {**builder.defaults, **options}
+    if not (isinstance(leaf_size, (int, np.integer)) and 1 <= leaf_size <= 64):
+        raise ValueError(f"leaf_size: expected an integer in [1, 64], got {leaf_size!r}")
+    max_leaf_size = max(8, leaf_size) if max_leaf_size is None else max_leaf_size
+    if not (isinstance(max_leaf_size, (int, np.integer)) and leaf_size <= max_leaf_size <= 64):
+        raise ValueError(f"max_leaf_size: expected an integer in [leaf_size={leaf_size}, 64], "
+                         f"got {max_leaf_size!r}")
+    policy = LeafPolicy(int(leaf_size), int(max_leaf_size))
+    cost = CostModel(float(traversal_cost), float(intersection_cost))
+    dev = get_device(device)
+    if mesh.n_faces == 0:
+        return BVH(mesh, np.zeros(0, NODE_DTYPE), np.zeros(0, np.uint32), 0, method, opts, cost,
+                   policy, device=dev)
+    compile0 = dev.compile_seconds
+    timer = Timer()
+    wall0 = time.perf_counter()
+    geom = upload(dev, mesh, timer)
+    raw = builder.build(geom, policy, cost, timer, **opts)
+    fin = finalize(geom, raw, policy, cost, timer)
+    wall = time.perf_counter() - wall0
+    timings = timer.seconds()
+    timings["total"] = sum(timings.values())
+    compile_s = dev.compile_seconds - compile0
+    timings["wall"] = wall - compile_s
+    return BVH(mesh, fin.nodes, fin.prim_ids, fin.depth, method, opts, cost, policy, timings,
+               compile_s, dev, (fin.nodes_buf, fin.tris_buf, fin.prims_buf))

@@ -1,0 +1,42 @@
+"""The SAH cost model shared by the builders (passed to their kernels) and the metrics.
+
+cost(inner) = traversal_cost * SA(node) + cost(left) + cost(right)
+cost(leaf)  = intersection_cost * N * SA(node)
+Reported SAH = cost(root) / SA(root), so a single leaf of N triangles costs N *
+intersection_cost and a perfect split of it halves the triangle term."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class CostModel:
+    traversal_cost: float = 1.0     # C_trav: cost of visiting one inner node
+    intersection_cost: float = 1.0  # C_isect: cost of testing one triangle
+
+    def __post_init__(self):
+        for name in ("traversal_cost", "intersection_cost"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name}: expected a positive finite number, got {v!r}")
+
+
+def box_areas(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    d = np.maximum(hi.astype(np.float64) - lo.astype(np.float64), 0.0)
+    return 2.0 * (d[:, 0] * d[:, 1] + d[:, 1] * d[:, 2] + d[:, 2] * d[:, 0])
+
+
+def sah_cost(lo, hi, counts, cost: CostModel) -> float:
+    """Normalised SAH of a tree given each node's box and primitive count (0 = inner).
+    Node 0 is the root; a tree whose root has zero area reports its leaf-count cost."""
+    if len(counts) == 0:
+        return 0.0
+    area = box_areas(lo, hi)
+    counts = np.asarray(counts, dtype=np.float64)
+    inner = counts == 0
+    total = cost.traversal_cost * area[inner].sum() + cost.intersection_cost * (counts * area).sum()
+    if area[0] > 0:
+        return float(total / area[0])
+    return float(cost.intersection_cost * counts.max())

@@ -1,0 +1,230 @@
+"""OpenCL device choice, context and profiling queue, program and kernel cache, timings.
+
+Every call that runs kernels takes ``device=``: ``None`` (the default device: the
+``BVHCL_DEVICE`` or ``PYOPENCL_CTX`` environment variable, else PoCL's pthread CPU
+device), a :class:`Device`, a ``pyopencl.Device``, an index into :func:`devices`, or a
+string matched against ``"platform: device"`` names (``"pthread"``, ``"basic"``) or given
+as pyopencl's ``"P:D"`` index form.
+"""
+from __future__ import annotations
+
+import os
+import pathlib
+import re
+import time
+from collections import defaultdict
+
+import numpy as np
+import pyopencl as cl
+
+_KERNEL_DIRS = [pathlib.Path(__file__).parent / "kernels",          # installed package
+                pathlib.Path(__file__).parent.parent / "kernels"]   # source checkout
+_INCLUDE = re.compile(r'^\s*#include\s+"([^"]+)"\s*$', re.M)
+
+
+def kernel_dir() -> pathlib.Path:
+    for d in _KERNEL_DIRS:
+        if (d / "bvh.h").is_file():
+            return d
+    raise FileNotFoundError("bvhcl kernels not found in " + ", ".join(map(str, _KERNEL_DIRS)))
+
+
+def load_source(name: str) -> str:
+    """Kernel source with ``#include "x.h"`` inlined: the source alone then identifies the
+    program, so PoCL's binary cache can never serve a build made with an older header."""
+    d = kernel_dir()
+    seen = set()
+
+    def expand(text):
+        def sub(m):
+            inc = m.group(1)
+            if inc in seen:
+                return ""
+            seen.add(inc)
+            return expand((d / inc).read_text())
+        return _INCLUDE.sub(sub, text)
+    return expand((d / name).read_text())
+
+
+def _is_oclgrind(dev: cl.Device) -> bool:
+    return "oclgrind" in dev.platform.name.lower()
+
+
+def _rank(dev: cl.Device):
+    """CPU first (PoCL pthread first of all), then GPUs and others, Oclgrind last."""
+    if _is_oclgrind(dev):
+        return (3, dev.name)
+    cpu = bool(dev.type & cl.device_type.CPU)
+    pthread = "pthread" in dev.name.lower()
+    return (0 if pthread else 1) if cpu else 2, dev.name
+
+
+def _all_cl_devices():
+    out = []
+    for p in cl.get_platforms():
+        try:
+            out.extend(p.get_devices())
+        except cl.Error:
+            pass
+    return out
+
+
+def devices() -> list["Device"]:
+    """All OpenCL devices, CPU first (PoCL pthread before basic), Oclgrind last."""
+    return [Device.of(d) for d in sorted(_all_cl_devices(), key=_rank)]
+
+
+def _describe(dev: cl.Device) -> str:
+    return f"{dev.platform.name.strip()}: {dev.name.strip()}"
+
+
+def _pick(spec, candidates):
+    if isinstance(spec, int):
+        return candidates[spec]
+    m = re.fullmatch(r"(\d+)(?::(\d+))?", spec.strip())
+    if m:   # pyopencl's PYOPENCL_CTX form "platform[:device]"
+        plat = cl.get_platforms()[int(m.group(1))]
+        return plat.get_devices()[int(m.group(2) or 0)]
+    matches = [d for d in candidates if spec.lower() in _describe(d).lower()]
+    if not matches:
+        names = "; ".join(_describe(d) for d in candidates)
+        raise ValueError(f"device {spec!r} matches no OpenCL device (have: {names})")
+    return matches[0]
+
+
+def get_device(device=None) -> "Device":
+    if isinstance(device, Device):
+        return device
+    if isinstance(device, cl.Device):
+        return Device.of(device)
+    candidates = sorted(_all_cl_devices(), key=_rank)
+    if not candidates:
+        raise RuntimeError("no OpenCL device found: pip install pocl-binary-distribution")
+    if device is None:
+        device = os.environ.get("BVHCL_DEVICE") or os.environ.get("PYOPENCL_CTX") or None
+    if device is None:
+        return Device.of(candidates[0])
+    return Device.of(_pick(device, candidates))
+
+
+class Timer:
+    """Collects profiling events per stage; seconds() sums device execution time."""
+
+    def __init__(self):
+        self.events = defaultdict(list)
+
+    def add(self, stage, event):
+        self.events[stage].append(event)
+
+    def seconds(self) -> dict:
+        out = {}
+        for stage, evs in self.events.items():
+            total = 0
+            for e in evs:
+                e.wait()
+                total += e.profile.end - e.profile.start
+            out[stage] = total * 1e-9
+        return out
+
+
+class Device:
+    """One OpenCL device with its context, in-order profiling queue and program cache."""
+
+    _cache: dict = {}
+
+    @classmethod
+    def of(cls, cl_device: cl.Device) -> "Device":
+        key = cl_device.int_ptr
+        if key not in cls._cache:
+            cls._cache[key] = cls(cl_device)
+        return cls._cache[key]
+
+    def __init__(self, cl_device: cl.Device):
+        self.cl_device = cl_device
+        self.name = _describe(cl_device)
+        self.context = cl.Context([cl_device])
+        self.queue = cl.CommandQueue(
+            self.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
+        self.is_cpu = bool(cl_device.type & cl.device_type.CPU) and not _is_oclgrind(cl_device)
+        self.has_fp64 = "cl_khr_fp64" in cl_device.extensions
+        self.compile_seconds = 0.0
+        self._programs: dict = {}
+
+    def __repr__(self):
+        return f"<bvhcl.Device {self.name}>"
+
+    def build_options(self, defines) -> list[str]:
+        opts = ["-cl-std=CL1.2"]
+        for k, v in sorted(defines.items()):
+            opts.append(f"-D{k}" if v is True else f"-D{k}={v}")
+        return opts
+
+    def kernels(self, filename: str, **defines) -> dict:
+        """cl.Kernel objects of one kernel file, built once per (file, defines)."""
+        key = (filename, tuple(sorted(defines.items())))
+        ks = self._programs.get(key)
+        if ks is None:
+            t0 = time.perf_counter()
+            prog = cl.Program(self.context, load_source(filename))
+            try:
+                prog.build(options=self.build_options(defines))
+            except cl.RuntimeError as e:
+                raise RuntimeError(f"building kernels/{filename} for {self.name} failed:\n{e}") from None
+            self.compile_seconds += time.perf_counter() - t0
+            ks = {k.function_name: k for k in prog.all_kernels()}
+            self._programs[key] = ks
+        return ks
+
+    # --- buffers -----------------------------------------------------------------
+    def to_device(self, array: np.ndarray) -> cl.Buffer:
+        a = np.ascontiguousarray(array)
+        if a.nbytes == 0:
+            return self.empty(16)
+        return cl.Buffer(self.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=a)
+
+    def empty(self, nbytes: int) -> cl.Buffer:
+        return cl.Buffer(self.context, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 16))
+
+    def zeros(self, nbytes: int) -> cl.Buffer:
+        buf = self.empty(nbytes)
+        cl.enqueue_fill_buffer(self.queue, buf, np.uint32(0), 0, max(int(nbytes), 16) // 4 * 4)
+        return buf
+
+    def read(self, buf: cl.Buffer, dtype, count: int) -> np.ndarray:
+        out = np.empty(count, dtype=dtype)
+        if count:
+            cl.enqueue_copy(self.queue, out, buf)
+        return out
+
+    def read_scalar(self, buf: cl.Buffer, dtype=np.uint32):
+        out = np.empty(1, dtype=dtype)
+        cl.enqueue_copy(self.queue, out, buf)
+        return out[0]
+
+    # --- launches ----------------------------------------------------------------
+    def run(self, kernel: cl.Kernel, n: int, *args, local: int = 64,
+            timer: Timer | None = None, stage: str | None = None):
+        """Launch `kernel` over n work-items, rounded up to the local size (kernels
+        bounds-check). The local size is always given: PoCL compiles each new local size
+        again, so a few fixed sizes keep compiles rare. Python ints become uint32 and
+        floats float32 arguments."""
+        if n <= 0:
+            return None
+        conv = []
+        for a in args:
+            if isinstance(a, (bool, np.bool_)):
+                conv.append(np.uint32(a))
+            elif isinstance(a, int):
+                conv.append(np.uint32(a))
+            elif isinstance(a, float):
+                conv.append(np.float32(a))
+            else:
+                conv.append(a)
+        gsize = ((n + local - 1) // local) * local
+        ev = kernel(self.queue, (gsize,), (local,), *conv)
+        if timer is not None:
+            timer.add(stage or kernel.function_name, ev)
+        return ev
+
+    def finish(self):
+        self.queue.finish()

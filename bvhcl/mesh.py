@@ -1,0 +1,125 @@
+"""Triangle mesh input: normalisation to float32 vertices and uint32 faces, validation."""
+from __future__ import annotations
+
+import os
+import pathlib
+
+import numpy as np
+
+
+class Mesh:
+    """A triangle mesh: ``vertices`` (V, 3) float32, ``faces`` (F, 3) uint32.
+
+    Accepts float32/float64 (or integer) vertices and integer faces; raises ValueError
+    for wrong shapes or dtypes, out-of-range or negative indices, and NaN/Inf in a vertex
+    that a face uses. Degenerate faces (zero area, repeated indices) are kept."""
+
+    def __init__(self, vertices, faces):
+        self.vertices, self.faces = _validate(vertices, faces)
+
+    @classmethod
+    def from_triangles(cls, triangles) -> "Mesh":
+        """From an (n, 3, 3) array of triangle corner positions."""
+        tri = np.asarray(triangles)
+        if tri.ndim != 3 or tri.shape[1:] != (3, 3):
+            raise ValueError(f"triangles: expected shape (n, 3, 3), got {tri.shape}")
+        n = tri.shape[0]
+        return cls(tri.reshape(-1, 3), np.arange(3 * n, dtype=np.uint32).reshape(n, 3))
+
+    @classmethod
+    def from_trimesh(cls, tm) -> "Mesh":
+        return cls(np.asarray(tm.vertices), np.asarray(tm.faces))
+
+    @classmethod
+    def load(cls, path) -> "Mesh":
+        """Anything trimesh loads; scenes are flattened into one mesh (transforms applied)."""
+        import trimesh
+        path = pathlib.Path(path)
+        if not path.is_file():
+            raise ValueError(f"mesh file {str(path)!r} does not exist")
+        try:
+            tm = trimesh.load(str(path), force="mesh", process=False)
+        except Exception as e:  # trimesh raises many types for broken files
+            raise ValueError(f"mesh file {str(path)!r} could not be read: {e}") from None
+        if not hasattr(tm, "faces") or len(getattr(tm, "faces", [])) == 0:
+            if getattr(tm, "vertices", None) is None or len(tm.vertices) == 0:
+                return cls(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32))
+        return cls.from_trimesh(tm)
+
+    @property
+    def n_faces(self) -> int:
+        return len(self.faces)
+
+    def triangles(self) -> np.ndarray:
+        """(F, 3, 3) float32 corner positions."""
+        return self.vertices[self.faces]
+
+    def degenerate_mask(self) -> np.ndarray:
+        """Faces that can never be hit: repeated indices or zero area in float32."""
+        tri = self.triangles().astype(np.float64)
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        f = self.faces
+        repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
+        return repeated | ~np.any(cross != 0, axis=1)
+
+    def __repr__(self):
+        return f"<bvhcl.Mesh {len(self.vertices)} vertices, {len(self.faces)} faces>"
+
+
+def as_mesh(obj, faces=None) -> Mesh:
+    """Mesh from a Mesh, (vertices, faces), an (n,3,3) array, a trimesh.Trimesh or a path."""
+    if faces is not None:
+        return Mesh(obj, faces)
+    if isinstance(obj, Mesh):
+        return obj
+    if isinstance(obj, (str, os.PathLike)):
+        return Mesh.load(obj)
+    if isinstance(obj, tuple) and len(obj) == 2:
+        return Mesh(*obj)
+    if hasattr(obj, "vertices") and hasattr(obj, "faces"):
+        return Mesh.from_trimesh(obj)
+    arr = np.asarray(obj)
+    if arr.ndim == 3:
+        return Mesh.from_triangles(arr)
+    raise ValueError("mesh: expected a Mesh, (vertices, faces), an (n, 3, 3) triangle array, "
+                     f"a trimesh.Trimesh or a file path; got {type(obj).__name__}")
+
+
+def _validate(vertices, faces):
+    v = np.asarray(vertices)
+    f = np.asarray(faces)
+    if v.dtype == object or not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
+        raise ValueError(f"vertices: expected a float array, got dtype {v.dtype}")
+    if v.ndim != 2 or v.shape[1] != 3:
+        if not (v.size == 0 and v.ndim <= 2):
+            raise ValueError(f"vertices: expected shape (V, 3), got {v.shape}")
+        v = v.reshape(0, 3)
+    if f.size == 0 and f.ndim <= 2:
+        f = f.reshape(0, 3).astype(np.int64)
+    if not np.issubdtype(f.dtype, np.integer):
+        if np.issubdtype(f.dtype, np.floating) and np.all(np.isfinite(f)) and np.all(f == np.round(f)):
+            f = f.astype(np.int64)
+        else:
+            raise ValueError(f"faces: expected an integer array, got dtype {f.dtype}")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces: expected shape (F, 3), got {f.shape}")
+    if len(f):
+        fmin, fmax = f.min(), f.max()
+        if fmin < 0:
+            bad = np.flatnonzero((f < 0).any(axis=1))
+            raise ValueError(f"faces: {len(bad)} faces have negative indices; first is face "
+                             f"{bad[0]} {f[bad[0]].tolist()}")
+        if fmax >= len(v):
+            bad = np.flatnonzero((f >= len(v)).any(axis=1))
+            raise ValueError(f"faces: {len(bad)} faces index past the {len(v)} vertices; "
+                             f"first is face {bad[0]} {f[bad[0]].tolist()}")
+    v32 = v.astype(np.float32)
+    if len(f):
+        finite_v = np.isfinite(v32).all(axis=1)
+        if not finite_v.all():
+            bad = np.flatnonzero(~finite_v[f].all(axis=1))
+            if len(bad):
+                what = "overflows float32 or is NaN/Inf" if np.isfinite(v).all() else "is NaN or Inf"
+                raise ValueError(f"vertices: {len(bad)} faces use a vertex that {what}; first is "
+                                 f"face {bad[0]} {f[bad[0]].tolist()}")
+    return np.ascontiguousarray(v32), np.ascontiguousarray(f.astype(np.uint32))

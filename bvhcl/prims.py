@@ -1,0 +1,65 @@
+"""Device primitives (kernels/prims.cl): exclusive scan and LSD radix sort."""
+from __future__ import annotations
+
+import numpy as np
+
+from .device import Device, Timer
+
+SCAN_WG = 128
+SCAN_BLOCK = SCAN_WG * 8
+SORT_BLOCK_MIN = 4096     # keys per radix block at least (one sequential work-item each)
+SORT_BLOCKS_MAX = 256
+
+
+def exclusive_scan(dev: Device, buf, n: int, out=None, timer: Timer | None = None,
+                   stage: str = "scan", read_total: bool = True):
+    """Exclusive prefix sum of n uint32 in `buf` into `out` (default: in place).
+    Returns the total (one 4-byte read) or, with read_total=False, its device buffer."""
+    ks = dev.kernels("prims.cl")
+    out = buf if out is None else out
+    total = dev.zeros(4)
+    if n > 0:
+        _scan(dev, ks, buf, n, out, total, timer, stage)
+    if read_total:
+        return int(dev.read_scalar(total))
+    return total
+
+
+def _scan(dev, ks, buf, n, out, total, timer, stage):
+    nblocks = (n + SCAN_BLOCK - 1) // SCAN_BLOCK
+    if nblocks == 1:
+        dev.run(ks["scan_exclusive"], SCAN_WG, buf, n, None, 0, out, total,
+                local=SCAN_WG, timer=timer, stage=stage)
+        return
+    sums = dev.empty(4 * nblocks)
+    dev.run(ks["scan_block_sums"], nblocks * SCAN_WG, buf, n, sums,
+            local=SCAN_WG, timer=timer, stage=stage)
+    _scan(dev, ks, sums, nblocks, sums, total, timer, stage)
+    dev.run(ks["scan_exclusive"], nblocks * SCAN_WG, buf, n, sums, 1, out, total,
+            local=SCAN_WG, timer=timer, stage=stage)
+
+
+def radix_sort(dev: Device, keys, values, n: int, key_bits: int = 32, timer: Timer | None = None,
+               stage: str = "sort", key_dtype=np.uint32):
+    """Stable LSD sort of n (key, uint32 value) pairs by the low `key_bits` bits of the
+    keys. Returns (keys, values) buffers holding the result: the inputs or scratch
+    buffers of the same size (ping-pong). key_dtype: np.uint32 or np.uint64."""
+    key_dtype = np.dtype(key_dtype)
+    if n <= 1:
+        return keys, values
+    ks = dev.kernels("prims.cl", KEY_T="ulong" if key_dtype.itemsize == 8 else "uint")
+    nblocks = min(SORT_BLOCKS_MAX, max(1, n // SORT_BLOCK_MIN))
+    block = (n + nblocks - 1) // nblocks
+    nblocks = (n + block - 1) // block
+    hist = dev.empty(4 * 256 * nblocks)
+    k2 = dev.empty(key_dtype.itemsize * n)
+    v2 = dev.empty(4 * n)
+    src_k, src_v, dst_k, dst_v = keys, values, k2, v2
+    for shift in range(0, key_bits, 8):
+        dev.run(ks["radix_histogram"], nblocks, src_k, n, shift, block, nblocks, hist,
+                local=1, timer=timer, stage=stage)
+        exclusive_scan(dev, hist, 256 * nblocks, timer=timer, stage=stage, read_total=False)
+        dev.run(ks["radix_scatter"], nblocks, src_k, src_v, n, shift, block, nblocks, hist,
+                dst_k, dst_v, local=1, timer=timer, stage=stage)
+        src_k, src_v, dst_k, dst_v = dst_k, dst_v, src_k, src_v
+    return src_k, src_v

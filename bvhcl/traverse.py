@@ -1,0 +1,116 @@
+"""Ray queries on the device (kernels/traverse.cl): input checks, launch, results."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .device import Device
+
+STACK_SIZES = (32, 64, 128, 256)   # few sizes: each one is a separate compiled program
+LOCAL_SIZE = 64
+
+
+class Hits(NamedTuple):
+    """Closest hits: t (float32, inf on a miss), prim (int32 face index, -1 on a miss),
+    u, v (float32; p = (1-u-v) v0 + u v1 + v v2). steps: (n, 2) uint32 nodes visited and
+    triangles tested per ray, when asked for."""
+    t: np.ndarray
+    prim: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    steps: np.ndarray | None = None
+
+
+def stack_size(depth: int) -> int:
+    for s in STACK_SIZES:
+        if depth + 1 <= s:
+            return s
+    raise ValueError(f"tree depth {depth} exceeds the largest traversal stack {STACK_SIZES[-1]}")
+
+
+def check_rays(origins, directions, tmin, tmax):
+    """float32 (n, 3) arrays and per-ray or scalar limits; ValueError naming what's wrong."""
+    o = np.asarray(origins)
+    d = np.asarray(directions)
+    for name, a in (("origins", o), ("directions", d)):
+        if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+            raise ValueError(f"{name}: expected a float array, got dtype {a.dtype}")
+        if a.ndim not in (1, 2) or a.shape[-1] != 3:
+            raise ValueError(f"{name}: expected shape (n, 3) or (3,), got {a.shape}")
+    if o.ndim == 1 and d.ndim == 1:
+        o, d = o[None], d[None]
+    elif o.ndim == 1:
+        o = np.broadcast_to(o, d.shape)
+    elif d.ndim == 1:
+        d = np.broadcast_to(d, o.shape)
+    if o.shape != d.shape:
+        raise ValueError(f"origins {o.shape} and directions {d.shape} must have the same shape")
+    n = len(o)
+    o = np.ascontiguousarray(o, dtype=np.float32)
+    d = np.ascontiguousarray(d, dtype=np.float32)
+    for name, a in (("origins", o), ("directions", d)):
+        bad = ~np.isfinite(a).all(axis=1)
+        if bad.any():
+            idx = np.flatnonzero(bad)
+            raise ValueError(f"{name}: {len(idx)} rays have NaN or Inf (or overflow float32); "
+                             f"first is ray {idx[0]} {a[idx[0]].tolist()}")
+    lims = []
+    for name, lim in (("tmin", tmin), ("tmax", tmax)):
+        a = np.asarray(lim, dtype=np.float64)
+        if a.ndim == 0:
+            if np.isnan(a):
+                raise ValueError(f"{name}: is NaN")
+            lims.append((None, float(a)))
+            continue
+        if a.shape != (n,):
+            raise ValueError(f"{name}: expected a scalar or shape ({n},), got {a.shape}")
+        if np.isnan(a).any():
+            raise ValueError(f"{name}: {int(np.isnan(a).sum())} values are NaN; first is ray "
+                             f"{int(np.flatnonzero(np.isnan(a))[0])}")
+        lims.append((np.ascontiguousarray(a, dtype=np.float32), 0.0))
+    return o, d, lims[0], lims[1]
+
+
+def trace(dev: Device, nodes_buf, n_nodes: int, tris_buf, prims_buf, depth: int, origins,
+          directions, tmin, tmax, any_hit=False, want_uv=True, count_steps=False):
+    o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax)
+    n = len(o)
+    defines = {"STACK_SIZE": stack_size(depth)}
+    if any_hit:
+        defines["ANY_HIT"] = True
+    if want_uv and not any_hit:
+        defines["WANT_UV"] = True
+    if count_steps:
+        defines["COUNT_STEPS"] = True
+    out_prim = np.full(n, -1 if not any_hit else 0, np.int32)
+    out_t = np.full(n, np.inf, np.float32)
+    out_u = np.zeros(n, np.float32)
+    out_v = np.zeros(n, np.float32)
+    steps = np.zeros((n, 2), np.uint32) if count_steps else None
+    if n == 0 or n_nodes == 0:
+        return out_t, out_prim, out_u, out_v, steps
+    k = dev.kernels("traverse.cl", **defines)["trace"]
+    ob, db = dev.to_device(o), dev.to_device(d)
+    tmin_b = dev.to_device(tmin_a) if tmin_a is not None else None
+    tmax_b = dev.to_device(tmax_a) if tmax_a is not None else None
+    t_b = dev.empty(4 * n) if not any_hit else None
+    p_b = dev.empty(4 * n)
+    u_b = dev.empty(4 * n) if "WANT_UV" in defines else None
+    v_b = dev.empty(4 * n) if "WANT_UV" in defines else None
+    s_b = dev.empty(8 * n) if count_steps else None
+    err = dev.zeros(4)
+    dev.run(k, n, nodes_buf, n_nodes, tris_buf, prims_buf, ob, db, n, tmin_b, tmax_b,
+            float(tmin_s), float(tmax_s), t_b, p_b, u_b, v_b, s_b, err, local=LOCAL_SIZE)
+    import pyopencl as cl
+    cl.enqueue_copy(dev.queue, out_prim, p_b)
+    if t_b is not None:
+        cl.enqueue_copy(dev.queue, out_t, t_b)
+    if u_b is not None:
+        cl.enqueue_copy(dev.queue, out_u, u_b)
+        cl.enqueue_copy(dev.queue, out_v, v_b)
+    if s_b is not None:
+        cl.enqueue_copy(dev.queue, steps, s_b)
+    if dev.read_scalar(err):
+        raise RuntimeError("traversal stack overflow: the tree is deeper than its recorded depth")
+    return out_t, out_prim, out_u, out_v, steps

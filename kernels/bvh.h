@@ -1,0 +1,56 @@
+/* Shared types and helpers for every bvhcl kernel (inlined by the host loader). */
+#ifndef BVHCL_BVH_H
+#define BVHCL_BVH_H
+
+/* Canonical binary node, 32 bytes (bvhcl.NODE_DTYPE).
+ * count == 0: inner, children first and first + 1; count > 0: leaf. */
+typedef struct { float lo[3]; uint first; float hi[3]; uint count; } Node;
+
+/* Per-primitive bounds; w lanes unused (padding keeps float4 loads aligned). */
+typedef struct { float4 lo; float4 hi; } Box;
+
+/* Raw tree written by builders: x = left child, y = right child for inner nodes;
+ * x = RAW_LEAF | first, y = count for leaves (into the builder's primitive order). */
+#define RAW_LEAF 0x80000000u
+#define INVALID_INDEX 0xFFFFFFFFu
+
+inline float box_area(float4 lo, float4 hi)
+{
+    float4 d = fmax(hi - lo, (float4)(0.0f));
+    return 2.0f * (d.x * d.y + d.y * d.z + d.z * d.x);
+}
+
+inline Box box_empty(void)
+{
+    Box b;
+    b.lo = (float4)(INFINITY, INFINITY, INFINITY, 0.0f);
+    b.hi = (float4)(-INFINITY, -INFINITY, -INFINITY, 0.0f);
+    return b;
+}
+
+inline Box box_union(Box a, Box b)
+{
+    Box r;
+    r.lo = fmin(a.lo, b.lo);
+    r.hi = fmax(a.hi, b.hi);
+    return r;
+}
+
+/* Float <-> uint mapping that preserves order, for sorting and integer atomics. */
+inline uint float_to_ordered(float f)
+{
+    uint u = as_uint(f);
+    return (u & 0x80000000u) ? ~u : (u | 0x80000000u);
+}
+
+inline float ordered_to_float(uint u)
+{
+    return as_float((u & 0x80000000u) ? (u & 0x7FFFFFFFu) : ~u);
+}
+
+inline float axis_of(float4 v, uint axis)
+{
+    return axis == 0 ? v.x : (axis == 1 ? v.y : v.z);
+}
+
+#endif

@@ -1,0 +1,104 @@
+/* Device primitives: exclusive prefix scan and LSD radix sort of (key, value) pairs.
+ * KEY_T is uint or ulong (set by the host's build options). */
+#include "bvh.h"
+
+#ifndef KEY_T
+#define KEY_T uint
+#endif
+
+#define SCAN_WG 128
+#define SCAN_ITEMS 8
+#define SCAN_BLOCK (SCAN_WG * SCAN_ITEMS)
+
+/* Sum of each SCAN_BLOCK-sized block of `in`. */
+kernel __attribute__((reqd_work_group_size(SCAN_WG, 1, 1)))
+void scan_block_sums(global const uint *in, uint n, global uint *block_sums)
+{
+    local uint part[SCAN_WG];
+    uint lid = get_local_id(0);
+    uint base = get_group_id(0) * SCAN_BLOCK + lid * SCAN_ITEMS;
+    uint s = 0;
+    for (uint k = 0; k < SCAN_ITEMS; ++k)
+        if (base + k < n) s += in[base + k];
+    part[lid] = s;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (uint off = SCAN_WG / 2; off > 0; off >>= 1) {
+        if (lid < off) part[lid] += part[lid + off];
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    if (lid == 0) block_sums[get_group_id(0)] = part[0];
+}
+
+/* Exclusive scan of each block, offset by block_offsets[group] when given.
+ * In place is allowed (out == in). The last group writes the grand total. */
+kernel __attribute__((reqd_work_group_size(SCAN_WG, 1, 1)))
+void scan_exclusive(global const uint *in, uint n, global const uint *block_offsets,
+                    uint has_offsets, global uint *out, global uint *total)
+{
+    local uint part[SCAN_WG];
+    uint lid = get_local_id(0);
+    uint g = get_group_id(0);
+    uint base = g * SCAN_BLOCK + lid * SCAN_ITEMS;
+    uint vals[SCAN_ITEMS];
+    uint s = 0;
+    for (uint k = 0; k < SCAN_ITEMS; ++k) {
+        vals[k] = (base + k < n) ? in[base + k] : 0u;
+        s += vals[k];
+    }
+    part[lid] = s;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (uint off = 1; off < SCAN_WG; off <<= 1) {  /* Hillis-Steele, inclusive */
+        uint v = (lid >= off) ? part[lid - off] : 0u;
+        barrier(CLK_LOCAL_MEM_FENCE);
+        part[lid] += v;
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    uint offset = has_offsets ? block_offsets[g] : 0u;
+    uint run = offset + part[lid] - s;
+    for (uint k = 0; k < SCAN_ITEMS; ++k) {
+        if (base + k < n) out[base + k] = run;
+        run += vals[k];
+    }
+    if (g == get_num_groups(0) - 1 && lid == SCAN_WG - 1) total[0] = offset + part[lid];
+}
+
+/* Radix sort, one work-item per block of keys: on a CPU each block is a sequential,
+ * cache-friendly loop, and stability is free. 8-bit digits; hist is digit-major
+ * ([256][nblocks]) so one exclusive scan yields every block's scatter offsets. */
+kernel void radix_histogram(global const KEY_T *keys, uint n, uint shift, uint block_size,
+                            uint nblocks, global uint *hist)
+{
+    uint b = get_global_id(0);
+    if (b >= nblocks) return;
+    uint cnt[256];
+    for (uint d = 0; d < 256; ++d) cnt[d] = 0;
+    uint begin = b * block_size;
+    uint end = min(n, begin + block_size);
+    for (uint i = begin; i < end; ++i) cnt[(uint)(keys[i] >> shift) & 255u]++;
+    for (uint d = 0; d < 256; ++d) hist[d * nblocks + b] = cnt[d];
+}
+
+kernel void radix_scatter(global const KEY_T *keys_in, global const uint *vals_in, uint n,
+                          uint shift, uint block_size, uint nblocks,
+                          global const uint *offsets, global KEY_T *keys_out,
+                          global uint *vals_out)
+{
+    uint b = get_global_id(0);
+    if (b >= nblocks) return;
+    uint off[256];
+    for (uint d = 0; d < 256; ++d) off[d] = offsets[d * nblocks + b];
+    uint begin = b * block_size;
+    uint end = min(n, begin + block_size);
+    for (uint i = begin; i < end; ++i) {
+        KEY_T k = keys_in[i];
+        uint p = off[(uint)(k >> shift) & 255u]++;
+        keys_out[p] = k;
+        vals_out[p] = vals_in[i];
+    }
+}
+
+kernel void iota(global uint *out, uint n)
+{
+    uint i = get_global_id(0);
+    if (i < n) out[i] = i;
+}
