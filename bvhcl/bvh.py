@@ -44,6 +44,7 @@ class BVH:
         self.compile_seconds = compile_seconds
         self._device = device
         self._buffers = buffers      # (nodes, tris, prim_ids) on self._device
+        self._sah_at_build = None
 
     def __repr__(self):
         return (f"<bvhcl.BVH {self.method}: {len(self.prim_ids)} prims, {len(self.nodes)} nodes, "
@@ -81,6 +82,30 @@ class BVH:
                                          origins, directions, tmin, tmax, any_hit=True)
         return hit.astype(bool)
 
+    # --- layouts and updates (implemented in wide.py and refit.py) -------------------
+    def collapse(self, width: int = 8, method: str = "sah"):
+        """Wide BVH (width 4 or 8) from this tree; see bvhcl.wide."""
+        from .wide import collapse
+        return collapse(self, width=width, method=method)
+
+    def refit(self, vertices, changed=None):
+        """New vertex positions, same faces and topology: boxes updated bottom-up on the
+        device; see bvhcl.refit."""
+        from .refit import refit
+        return refit(self, vertices, changed=changed)
+
+    @property
+    def sah_at_build(self) -> float:
+        if getattr(self, "_sah_at_build", None) is None:
+            self._sah_at_build = sah_cost(self.nodes["lo"], self.nodes["hi"], self.nodes["count"], self.cost)
+        return self._sah_at_build
+
+    @property
+    def degradation(self) -> float:
+        """SAH now / SAH when built (1.0 until a refit moves things)."""
+        now = sah_cost(self.nodes["lo"], self.nodes["hi"], self.nodes["count"], self.cost)
+        return now / self.sah_at_build if self.sah_at_build > 0 else 1.0
+
     # --- checks and metrics ----------------------------------------------------------
     def validate(self) -> "BVH":
         """Checks the node contract; raises InvalidBVH naming the first broken node."""
@@ -99,6 +124,7 @@ class BVH:
             "method": self.method,
             "prims": int(len(self.prim_ids)),
             "sah": sah_cost(nodes["lo"], nodes["hi"], count, self.cost),
+            "sah_at_build": self.sah_at_build,
             "depth_max": int(depth.max()) if len(nodes) else 0,
             "depth_mean": float(depth[leaves].mean()) if leaves.any() else 0.0,
             "nodes": int(len(nodes)),

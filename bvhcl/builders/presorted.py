@@ -28,7 +28,7 @@ def presort(geom: Geometry, timer: Timer):
         dev.run(ks["centroid_keys"], n, geom.centroids, n, axis, keys, timer=timer, stage="presort")
         dev.run(prims["iota"], n, vals, n, timer=timer, stage="presort")
         _, sorted_vals = radix_sort(dev, keys, vals, n, timer=timer, stage="presort")
-        cl.enqueue_copy(dev.queue, order, sorted_vals, byte_count=4 * n, dest_offset=4 * axis * n)
+        cl.enqueue_copy(dev.queue, order, sorted_vals, byte_count=4 * n, dst_offset=4 * axis * n)
     return order
 
 

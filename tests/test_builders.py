@@ -1,0 +1,100 @@
+"""The foundation's test matrix, run for every registered builder: validate(), the
+independent contract walk, and hits against Embree (or brute force on small scenes)."""
+import numpy as np
+import pytest
+
+import bvhcl
+from bvhcl import scenes
+
+from helpers import check_build, real_mesh_path
+
+METHODS = bvhcl.methods()
+
+PROCEDURAL = {
+    "icosphere3": lambda: scenes.icosphere(3),
+    "soup": lambda: scenes.random_soup(3000, seed=3),
+    "flat_grid": lambda: scenes.grid(24, 24),
+    "identical": lambda: scenes.identical(500),
+    "offset_1e6": lambda: scenes.offset(scenes.icosphere(2), 1e6),
+    "one_triangle": lambda: bvhcl.Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]]),
+    "two_triangles": lambda: bvhcl.Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], [[0, 1, 2], [1, 3, 2]]),
+    "default_scene": scenes.default_scene,
+}
+
+REAL = ["cornell_box", "suzanne", "utah_teapot", "cad_adis16480", "stanford_bunny"]
+
+
+@pytest.mark.parametrize("scene", list(PROCEDURAL))
+@pytest.mark.parametrize("method", METHODS)
+def test_procedural(method, scene):
+    mesh = PROCEDURAL[scene]()
+    bvh = bvhcl.build(mesh, method=method)
+    check_build(bvh, mesh, inward=scene.startswith("offset"))
+
+
+@pytest.mark.parametrize("name", REAL)
+@pytest.mark.parametrize("method", METHODS)
+def test_real_mesh(method, name):
+    path = real_mesh_path(name)
+    if path is None:
+        pytest.skip(f"{name} not in the shared meshes")
+    mesh = bvhcl.Mesh.load(path)
+    bvh = bvhcl.build(mesh, method=method)
+    check_build(bvh, mesh, n_random=3000, camera=40)
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("leaf_size", [1, 2, 8])
+def test_leaf_size(method, leaf_size):
+    mesh = scenes.icosphere(2)
+    bvh = bvhcl.build(mesh, method=method, leaf_size=leaf_size)
+    check_build(bvh, mesh, n_random=500, camera=16)
+    st = bvh.stats()
+    assert st["leaf_size_max"] <= max(bvh.policy.max_leaf_size, leaf_size)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_empty_mesh(method):
+    mesh = bvhcl.Mesh(np.zeros((0, 3)), np.zeros((0, 3), int))
+    bvh = bvhcl.build(mesh, method=method)
+    bvh.validate()
+    hits = bvh.intersect(np.zeros((5, 3)), np.ones((5, 3)))
+    assert (hits.prim == -1).all() and np.isinf(hits.t).all()
+    assert not bvh.occluded(np.zeros((5, 3)), np.ones((5, 3))).any()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_degenerate_faces_stay_and_never_hit(method):
+    good = scenes.icosphere(2)
+    nv = len(good.vertices)
+    # zero-area (collinear) and repeated-index faces appended to a closed sphere
+    v = np.concatenate([good.vertices, [[0, 0, 0], [0.5, 0, 0], [1, 0, 0]]])
+    bad = np.array([[nv, nv + 1, nv + 2], [0, 0, 1], [3, 3, 3], [nv, nv, nv + 2]])
+    mesh = bvhcl.Mesh(v, np.concatenate([good.faces, bad]))
+    bvh = bvhcl.build(mesh, method=method)
+    check_build(bvh, mesh, n_random=2000, camera=32, brute=False)
+    assert bvh.stats()["degenerate_prims"] == 4
+    # rays straight through the degenerate faces' points
+    o = np.array([[0.25, 0, -5], [0.5, 0, -5], [0, 0, -5]], np.float32)
+    hits = bvh.intersect(o, np.array([0, 0, 1.0]))
+    assert not np.isin(hits.prim, np.arange(good.n_faces, mesh.n_faces)).any()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_deterministic(method):
+    mesh = scenes.random_soup(2000, seed=5)
+    a = bvhcl.build(mesh, method=method)
+    b = bvhcl.build(mesh, method=method)
+    assert (a.nodes.tobytes() == b.nodes.tobytes()) and (a.prim_ids == b.prim_ids).all()
+
+
+def test_unknown_method_and_option():
+    mesh = scenes.icosphere(1)
+    with pytest.raises(ValueError, match="unknown builder"):
+        bvhcl.build(mesh, method="nope")
+    with pytest.raises(ValueError, match="unknown option"):
+        bvhcl.build(mesh, method="midpoint", bins=3)
+    with pytest.raises(ValueError, match="leaf_size"):
+        bvhcl.build(mesh, method="midpoint", leaf_size=0)
+    with pytest.raises(ValueError, match="traversal_cost"):
+        bvhcl.build(mesh, method="midpoint", traversal_cost=-1)
