@@ -55,3 +55,45 @@ def gather_triangles(dev: Device, geom: Geometry, prim_order, timer: Timer):
     dev.run(ks["gather_triangles"], geom.n, geom.vertices, geom.faces, prim_order, geom.n, tris,
             timer=timer, stage="finalize")
     return tris
+
+
+# ---- Morton codes -----------------------------------------------------------------
+MORTON_BITS = (30, 63)
+# An axis whose centroid extent is below this fraction of the largest extent carries
+# no information at 2^21 resolution: its bits go to the other axes.
+MORTON_FLAT = 2.0 ** -21
+
+
+def morton_axes(lo, hi, bits: int):
+    """(rows, n_axes, max_q): per live axis a row 2^b / extent on that axis, b the bits
+    it gets (bits split evenly; for two axes the first gets the smaller half)."""
+    ext = np.maximum(np.asarray(hi, np.float64)[:3] - np.asarray(lo, np.float64)[:3], 0.0)
+    big = ext.max() if ext.size else 0.0
+    live = [a for a in range(3) if big > 0 and ext[a] > big * MORTON_FLAT]
+    k = len(live)
+    per = [bits // k + (1 if j >= k - bits % k else 0) for j in range(k)] if k else []
+    rows = np.zeros((3, 4), np.float32)
+    max_q = [0, 0, 0]
+    for j, (a, b) in enumerate(zip(live, per)):
+        # one float below 2^b so that the far end quantises to 2^b - 1, not 2^b
+        rows[j, a] = np.float32(np.nextafter(np.float32(2.0 ** b), np.float32(0)) / ext[a])
+        max_q[j] = (1 << b) - 1
+    return rows, k, max_q
+
+
+def morton_codes(dev: Device, geom: Geometry, bits: int, timer: Timer, stage: str = "morton"):
+    """(codes, ids): Morton code of every centroid (uint for 30 bits, ulong for 63) and
+    the identity permutation, ready for radix_sort(key_bits=bits). One 32-byte read of
+    the centroid bounds picks the live axes."""
+    if bits not in MORTON_BITS:
+        raise ValueError(f"morton_bits: expected one of {MORTON_BITS}, got {bits!r}")
+    n = geom.n
+    cb = dev.read(reduce_bounds(dev, geom.centroids, n, timer, points=True), BOX_DTYPE, 1)[0]
+    rows, k, max_q = morton_axes(cb["lo"], cb["hi"], bits)
+    ks = dev.kernels("geometry.cl", MORTON_BITS=bits)
+    codes = dev.empty((8 if bits > 32 else 4) * n)
+    ids = dev.empty(4 * n)
+    lo = np.array([cb["lo"][0], cb["lo"][1], cb["lo"][2], 0], np.float32)
+    dev.run(ks["morton_codes"], n, geom.centroids, n, lo, rows[0], rows[1], rows[2], k,
+            *[np.uint64(q) for q in max_q], codes, ids, timer=timer, stage=stage)
+    return codes, ids

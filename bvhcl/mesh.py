@@ -113,7 +113,8 @@ def _validate(vertices, faces):
             bad = np.flatnonzero((f >= len(v)).any(axis=1))
             raise ValueError(f"faces: {len(bad)} faces index past the {len(v)} vertices; "
                              f"first is face {bad[0]} {f[bad[0]].tolist()}")
-    v32 = v.astype(np.float32)
+    with np.errstate(over="ignore"):
+        v32 = v.astype(np.float32)      # overflow to inf is reported below
     if len(f):
         finite_v = np.isfinite(v32).all(axis=1)
         if not finite_v.all():

@@ -54,3 +54,71 @@ kernel void gather_triangles(global const float *vertices, global const uint *fa
     tris[3 * k + 1] = (float4)(vload3(f.y, vertices), 0.0f);
     tris[3 * k + 2] = (float4)(vload3(f.z, vertices), 0.0f);
 }
+
+/* ---- Morton codes ---------------------------------------------------------------
+ * Centroids quantised over the centroid bounds and bit-interleaved. The host picks the
+ * live axes (those with extent) and passes one row per live axis: q_j = dot(c - lo,
+ * row_j) with row_j = 2^bits_j / extent * e_axis, so a flat scene spends all its bits
+ * on the axes that have extent and a zero extent never divides. MORTON_BITS is 30 (uint
+ * codes) or 63 (ulong codes). */
+#ifndef MORTON_BITS
+#define MORTON_BITS 30
+#endif
+#if MORTON_BITS > 32
+typedef ulong morton_t;
+#else
+typedef uint morton_t;
+#endif
+
+/* Bits 0..20 of x to bits 0, 3, 6, ..., 60. */
+inline ulong morton_spread3(ulong x)
+{
+    x &= 0x1FFFFFul;
+    x = (x | x << 32) & 0x1F00000000FFFFul;
+    x = (x | x << 16) & 0x1F0000FF0000FFul;
+    x = (x | x << 8) & 0x100F00F00F00F00Ful;
+    x = (x | x << 4) & 0x10C30C30C30C30C3ul;
+    x = (x | x << 2) & 0x1249249249249249ul;
+    return x;
+}
+
+/* Bits 0..31 of x to bits 0, 2, 4, ..., 62. */
+inline ulong morton_spread2(ulong x)
+{
+    x &= 0xFFFFFFFFul;
+    x = (x | x << 16) & 0x0000FFFF0000FFFFul;
+    x = (x | x << 8) & 0x00FF00FF00FF00FFul;
+    x = (x | x << 4) & 0x0F0F0F0F0F0F0F0Ful;
+    x = (x | x << 2) & 0x3333333333333333ul;
+    x = (x | x << 1) & 0x5555555555555555ul;
+    return x;
+}
+
+inline ulong morton_quantise(float4 d, float4 row, ulong max_q)
+{
+    float q = d.x * row.x + d.y * row.y + d.z * row.z;
+    return min(convert_ulong_sat(q), max_q);
+}
+
+/* n_axes live axes (0..3); max_q0..2: the largest quantised value per row. For 2 live
+ * axes row 0 has one bit fewer than row 1 when the total is odd (63 = 31 + 32). */
+kernel void morton_codes(global const float4 *centroids, uint n, float4 lo, float4 row0,
+                         float4 row1, float4 row2, uint n_axes, ulong max_q0, ulong max_q1,
+                         ulong max_q2, global morton_t *codes, global uint *ids)
+{
+    uint i = get_global_id(0);
+    if (i >= n) return;
+    float4 d = centroids[i] - lo;
+    ulong q0 = morton_quantise(d, row0, max_q0);
+    ulong q1 = morton_quantise(d, row1, max_q1);
+    ulong q2 = morton_quantise(d, row2, max_q2);
+    ulong code;
+    if (n_axes == 3)
+        code = (morton_spread3(q0) << 2) | (morton_spread3(q1) << 1) | morton_spread3(q2);
+    else if (n_axes == 2)
+        code = (morton_spread2(q0) << 1) | morton_spread2(q1);
+    else
+        code = (n_axes == 1) ? q0 : 0ul;
+    codes[i] = (morton_t)code;
+    ids[i] = i;
+}

@@ -1,0 +1,100 @@
+/* Ray setup, robust slab test and watertight ray/triangle test shared by the binary
+ * (traverse.cl) and wide (traverse_wide.cl) traversals, so both give identical hits.
+ * Include after `#pragma OPENCL FP_CONTRACT OFF`: watertightness needs it. */
+#ifndef BVHCL_RAY_H
+#define BVHCL_RAY_H
+#include "bvh.h"
+
+#ifdef cl_khr_fp64
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+#define HAVE_FP64 1
+#endif
+
+/* 1 + 2 gamma(3): the far distance of a slab test widened so rounding never drops a
+ * box that the ray really enters (Ize 2013; PBRT's gamma bound). */
+#define ROBUST_FAR 1.00000036f
+
+typedef struct {
+    float3 org, inv;
+    int3 neg;             /* direction component < 0: slabs swap near and far planes */
+    int kx, ky, kz;       /* watertight test: kz = dominant axis */
+    float sx, sy, sz;     /* shear constants */
+} Ray;
+
+inline float comp(float3 v, int k) { return k == 0 ? v.x : (k == 1 ? v.y : v.z); }
+
+inline Ray ray_setup(float3 o, float3 d)
+{
+    Ray r;
+    d = d + (float3)(0.0f);          /* -0 -> +0: zero components get inv = +inf */
+    r.org = o;
+    r.inv = (float3)(1.0f) / d;
+    r.neg = isless(d, (float3)(0.0f));
+    float3 ad = fabs(d);
+    r.kz = (ad.x >= ad.y && ad.x >= ad.z) ? 0 : (ad.y >= ad.z ? 1 : 2);
+    r.kx = r.kz == 2 ? 0 : r.kz + 1;
+    r.ky = r.kx == 2 ? 0 : r.kx + 1;
+    float dz = comp(d, r.kz);
+    if (dz < 0.0f) { int t = r.kx; r.kx = r.ky; r.ky = t; }
+    r.sx = comp(d, r.kx) / dz;
+    r.sy = comp(d, r.ky) / dz;
+    r.sz = 1.0f / dz;
+    return r;
+}
+
+/* Robust slab test. NaN only arises as 0 * inf for a zero direction component with the
+ * origin on a slab plane; fmax/fmin map it to "inside", which is conservative. */
+inline bool box_hit(global const float4 *nodes4, uint node, const Ray *r, float tmin,
+                    float tmax, float *tnear)
+{
+    float3 lo = nodes4[2 * node].xyz;
+    float3 hi = nodes4[2 * node + 1].xyz;
+    float3 tn = fmax((select(lo, hi, r->neg) - r->org) * r->inv, (float3)(-INFINITY));
+    float3 tf = fmin((select(hi, lo, r->neg) - r->org) * r->inv, (float3)(INFINITY));
+    float n = fmax(fmax(tn.x, tn.y), fmax(tn.z, tmin));
+    float f = fmin(fmin(tf.x, tf.y), tf.z) * ROBUST_FAR;
+    f = fmin(f, tmax);
+    *tnear = n;
+    return n <= f;
+}
+
+/* Watertight ray/triangle test (Woop, Benthin, Wald 2013). tris holds 12 floats per
+ * triangle (three float4 vertices), read by component so the ray's axis permutation
+ * costs no branches. Accepts tmin <= t < tmax. */
+inline bool tri_hit(global const float *tris, uint k, const Ray *r, float tmin, float tmax,
+                    float *t_out, float *u_out, float *v_out)
+{
+    global const float *p = tris + 12 * k;
+    float ox = comp(r->org, r->kx), oy = comp(r->org, r->ky), oz = comp(r->org, r->kz);
+    float Az = p[r->kz] - oz, Bz = p[4 + r->kz] - oz, Cz = p[8 + r->kz] - oz;
+    float Ax = (p[r->kx] - ox) - r->sx * Az;
+    float Ay = (p[r->ky] - oy) - r->sy * Az;
+    float Bx = (p[4 + r->kx] - ox) - r->sx * Bz;
+    float By = (p[4 + r->ky] - oy) - r->sy * Bz;
+    float Cx = (p[8 + r->kx] - ox) - r->sx * Cz;
+    float Cy = (p[8 + r->ky] - oy) - r->sy * Cz;
+    float U = Cx * By - Cy * Bx;
+    float V = Ax * Cy - Ay * Cx;
+    float W = Bx * Ay - By * Ax;
+#ifdef HAVE_FP64
+    if (U == 0.0f || V == 0.0f || W == 0.0f) {   /* on an edge in float: decide in double */
+        U = (float)((double)Cx * (double)By - (double)Cy * (double)Bx);
+        V = (float)((double)Ax * (double)Cy - (double)Ay * (double)Cx);
+        W = (float)((double)Bx * (double)Ay - (double)By * (double)Ax);
+    }
+#endif
+    if ((U < 0.0f || V < 0.0f || W < 0.0f) && (U > 0.0f || V > 0.0f || W > 0.0f)) return false;
+    float det = U + V + W;
+    if (det == 0.0f) return false;               /* degenerate or edge-on */
+    float T = U * (r->sz * Az) + V * (r->sz * Bz) + W * (r->sz * Cz);
+    if (det < 0.0f) { det = -det; T = -T; }
+    if (T < tmin * det || T >= tmax * det) return false;
+    float inv_det = 1.0f / det;
+    float sgn = (U + V + W) < 0.0f ? -1.0f : 1.0f;
+    *t_out = T * inv_det;
+    *u_out = sgn * V * inv_det;   /* Embree: p = (1-u-v) v0 + u v1 + v v2 */
+    *v_out = sgn * W * inv_det;
+    return true;
+}
+
+#endif

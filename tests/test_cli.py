@@ -1,0 +1,34 @@
+"""The command line: devices, build (with --out), trace, demo."""
+import subprocess
+import sys
+
+import bvhcl
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "bvhcl", *args], capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_devices():
+    r = run("devices")
+    assert r.returncode == 0 and "pthread" in r.stdout
+
+
+def test_build_and_save(tmp_path):
+    out = tmp_path / "b.npz"
+    r = run("build", "--method", "midpoint", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "sah" in r.stdout and "finalize" in r.stdout
+    assert bvhcl.load(out).mesh.n_faces > 1000
+
+
+def test_trace_agrees_with_embree():
+    r = run("trace", "--method", "midpoint", "--rays", "random", "--n", "20000")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "mismatches vs Embree 0 " in r.stdout
+
+
+def test_bad_method_is_an_error():
+    r = run("build", "--method", "nope")
+    assert r.returncode != 0 and "invalid choice" in r.stderr

@@ -1,0 +1,62 @@
+"""Device layer: listing, selection, program cache, timings."""
+import os
+import subprocess
+import sys
+
+import pytest
+
+import bvhcl
+from bvhcl import scenes
+
+
+def test_devices_cpu_first():
+    devs = bvhcl.devices()
+    assert devs, "no OpenCL device"
+    assert devs[0].is_cpu and "pthread" in devs[0].name.lower()
+    oclgrind = [i for i, d in enumerate(devs) if "oclgrind" in d.name.lower()]
+    assert all(i == len(devs) - 1 for i in oclgrind)
+
+
+def test_default_is_pthread_and_selection():
+    assert "pthread" in bvhcl.get_device().name.lower()
+    d = bvhcl.get_device("pthread")
+    assert bvhcl.get_device(d) is d
+    assert bvhcl.get_device(d.cl_device) is d
+    assert bvhcl.get_device(0) is bvhcl.devices()[0]
+    with pytest.raises(ValueError, match="matches no OpenCL device"):
+        bvhcl.get_device("no-such-device")
+
+
+def test_env_selects_device():
+    code = "import bvhcl; print(bvhcl.get_device().name)"
+    env = dict(os.environ, POCL_DEVICES="pthread basic", BVHCL_DEVICE="basic")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True).stdout
+    assert "basic" in out.lower()
+
+
+def test_basic_device_builds_and_traces():
+    if not any("basic" in d.name.lower() for d in bvhcl.devices()):
+        pytest.skip("PoCL basic device not enabled (POCL_DEVICES)")
+    from helpers import check_build
+    mesh = scenes.icosphere(2)
+    check_build(bvhcl.build(mesh, method="midpoint", device="basic"), mesh, n_random=500, camera=16)
+
+
+def test_kernel_objects_cached():
+    dev = bvhcl.get_device()
+    a = dev.kernels("geometry.cl")
+    b = dev.kernels("geometry.cl")
+    assert a is b and a["prim_bounds"] is b["prim_bounds"]
+    before = dev.compile_seconds
+    dev.kernels("geometry.cl")
+    assert dev.compile_seconds == before
+
+
+def test_timings_and_compile_apart():
+    bvh = bvhcl.build(scenes.icosphere(3), method="midpoint")
+    t = bvh.timings
+    assert {"bounds", "finalize", "total"} <= set(t)
+    assert all(v >= 0 for v in t.values())
+    assert t["total"] == pytest.approx(sum(v for k, v in t.items() if k not in ("total", "wall")))
+    assert bvh.compile_seconds >= 0

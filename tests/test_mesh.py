@@ -1,0 +1,90 @@
+"""Mesh input forms and validation errors."""
+import numpy as np
+import pytest
+
+import bvhcl
+from bvhcl.mesh import as_mesh
+
+from helpers import real_mesh_path
+
+V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], np.float64)
+F = np.array([[0, 1, 2], [1, 3, 2]])
+
+
+def test_forms_agree():
+    import trimesh
+    a = bvhcl.Mesh(V, F)
+    assert a.vertices.dtype == np.float32 and a.faces.dtype == np.uint32
+    b = bvhcl.Mesh.from_triangles(V[F])
+    c = bvhcl.Mesh.from_trimesh(trimesh.Trimesh(V, F, process=False))
+    d = as_mesh((V, F))
+    for m in (b, c, d):
+        assert np.array_equal(m.triangles(), a.triangles())
+    bvh = bvhcl.build(V[F], method="midpoint")      # build accepts the array forms too
+    assert len(bvh.prim_ids) == 2
+
+
+def test_load_file(tmp_path):
+    import trimesh
+    p = tmp_path / "quad.ply"
+    trimesh.Trimesh(V, F, process=False).export(str(p))
+    m = bvhcl.Mesh.load(p)
+    assert m.n_faces == 2
+    bvh = bvhcl.build(str(p), method="midpoint")
+    assert bvh.mesh.n_faces == 2
+
+
+def test_load_real_scene_flattened():
+    path = real_mesh_path("cornell_box")
+    if path is None:
+        pytest.skip("shared meshes missing")
+    m = bvhcl.Mesh.load(path)
+    assert m.n_faces == 36
+
+
+@pytest.mark.parametrize("vertices, faces, match", [
+    (np.zeros((4, 2)), F, "vertices: expected shape"),
+    (V, np.array([0, 1, 2]), "faces: expected shape"),
+    (V.astype(str), F, "vertices: expected a float"),
+    (V, F.astype(np.float32) + 0.5, "faces: expected an integer"),
+    (V, np.array([[0, 1, 4]]), "index past the 4 vertices; first is face 0"),
+    (V, np.array([[0, 1, 2], [0, -1, 2]]), "negative indices; first is face 1"),
+])
+def test_bad_input(vertices, faces, match):
+    with pytest.raises(ValueError, match=match):
+        bvhcl.Mesh(vertices, faces)
+
+
+def test_nan_in_used_vertex_named():
+    v = V.copy()
+    v[3, 1] = np.nan
+    with pytest.raises(ValueError, match=r"1 faces use a vertex that is NaN or Inf; first is face 1"):
+        bvhcl.Mesh(v, F)
+    v[3, 1] = np.inf
+    with pytest.raises(ValueError, match="NaN or Inf"):
+        bvhcl.build((v, F), method="midpoint")
+    # an unused NaN vertex is harmless
+    v2 = np.concatenate([V, [[np.nan, 0, 0]]])
+    assert bvhcl.Mesh(v2, F).n_faces == 2
+
+
+def test_float32_overflow_named():
+    v = V.copy()
+    v[0, 0] = 1e40
+    with pytest.raises(ValueError, match="overflows float32"):
+        bvhcl.Mesh(v, F)
+
+
+def test_bad_objects():
+    with pytest.raises(ValueError, match="does not exist"):
+        bvhcl.Mesh.load("/nonexistent/mesh.ply")
+    with pytest.raises(ValueError, match="expected a Mesh"):
+        as_mesh(42)
+    with pytest.raises(ValueError, match=r"triangles: expected shape \(n, 3, 3\)"):
+        bvhcl.Mesh.from_triangles(np.zeros((4, 3, 2)))
+
+
+def test_degenerate_mask():
+    v = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0]], np.float32)
+    m = bvhcl.Mesh(v, [[0, 1, 2], [0, 0, 3], [0, 1, 3]])
+    assert m.degenerate_mask().tolist() == [True, True, False]

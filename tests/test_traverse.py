@@ -1,0 +1,121 @@
+"""Query semantics: limits, any hit, barycentrics, steps, axis rays, bad rays."""
+import numpy as np
+import pytest
+
+import bvhcl
+from bvhcl import rays, scenes
+from bvhcl.reference import EmbreeReference, brute_force, compare_hits
+
+METHODS = bvhcl.methods()
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    mesh = scenes.icosphere(3)
+    return mesh, {m: bvhcl.build(mesh, method=m) for m in METHODS}
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_tmin_tmax(sphere, method):
+    mesh, bvhs = sphere
+    bvh = bvhs[method]
+    o, d = rays.random_rays(mesh, 2000, seed=4)
+    rng = np.random.default_rng(0)
+    tmin = rng.uniform(0, 0.5, len(o)).astype(np.float32)
+    tmax = (tmin + rng.uniform(0, 2, len(o))).astype(np.float32)
+    got = bvh.intersect(o, d, tmin, tmax)
+    want = brute_force(mesh, o, d, tmin, tmax)
+    assert compare_hits(got, want)["mismatches"] == 0
+    hit = got.prim >= 0
+    assert (got.t[hit] >= tmin[hit]).all() and (got.t[hit] < tmax[hit]).all()
+    occ = bvh.occluded(o, d, tmin, tmax)
+    assert (occ == (want.prim >= 0)).all()
+    # tmin > tmax never hits
+    assert (bvh.intersect(o, d, 1.0, 0.5).prim == -1).all()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_barycentrics_match_embree(sphere, method):
+    mesh, bvhs = sphere
+    o, d = rays.camera_rays(mesh, 32, 32)
+    got = bvhs[method].intersect(o, d)
+    want = EmbreeReference(mesh).intersect(o, d)
+    same = (got.prim == want.prim) & (got.prim >= 0)
+    assert same.sum() > 200
+    assert np.abs(got.u[same] - want.u[same]).max() < 1e-4
+    assert np.abs(got.v[same] - want.v[same]).max() < 1e-4
+    # reconstructing the hit point from u, v agrees with origin + t * direction
+    tri = mesh.vertices[mesh.faces[got.prim[same]]].astype(np.float64)
+    u, v = got.u[same, None], got.v[same, None]
+    p_uv = (1 - u - v) * tri[:, 0] + u * tri[:, 1] + v * tri[:, 2]
+    p_t = o[same] + got.t[same, None] * d[same]
+    assert np.abs(p_uv - p_t).max() < 1e-4
+    no_uv = bvhs[method].intersect(o, d, uv=False)
+    assert (no_uv.prim == got.prim).all() and (no_uv.u == 0).all()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_steps(sphere, method):
+    mesh, bvhs = sphere
+    o, d = rays.camera_rays(mesh, 16, 16)
+    h = bvhs[method].intersect(o, d, return_steps=True)
+    assert h.steps.shape == (len(o), 2)
+    hit = h.prim >= 0
+    assert (h.steps[hit, 0] >= 1).all() and (h.steps[hit, 1] >= 1).all()
+    assert h.steps[:, 0].max() <= len(bvhs[method].nodes)
+
+
+def test_axis_parallel_rays_on_box():
+    """Axis-parallel rays (zero direction components), including rays that lie exactly in
+    the planes of box faces and through edges and vertices of a closed box mesh."""
+    import trimesh
+    box = bvhcl.Mesh.from_trimesh(trimesh.creation.box(extents=(2, 2, 2)))
+    bvh = bvhcl.build(box, method=METHODS[0])
+    grid = np.array([-1.0, -0.5, 0.0, 0.5, 1.0], np.float32)
+    X, Y = np.meshgrid(grid, grid)
+    pts = np.stack([X.ravel(), Y.ravel()], 1)
+    o_list, d_list = [], []
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            o = np.zeros((len(pts), 3), np.float32)
+            others = [a for a in range(3) if a != axis]
+            o[:, others] = pts
+            o[:, axis] = -5 * sign
+            d = np.zeros(3, np.float32)
+            d[axis] = sign
+            o_list.append(o)
+            d_list.append(np.broadcast_to(d, o.shape))
+    o, d = np.concatenate(o_list), np.concatenate(d_list)
+    got = bvh.intersect(o, d)
+    # every ray meets the closed box (interior, edges and corners alike) at t = 4
+    assert (got.prim >= 0).all()
+    assert np.allclose(got.t, 4.0)
+    assert bvh.occluded(o, d).all()
+
+
+def test_zero_direction_misses_and_bad_rays():
+    bvh = bvhcl.build(scenes.icosphere(1), method=METHODS[0])
+    h = bvh.intersect(np.zeros((2, 3)), np.zeros((2, 3)))
+    assert (h.prim == -1).all() and np.isinf(h.t).all()
+    with pytest.raises(ValueError, match=r"directions: 1 rays have NaN or Inf .*first is ray 1"):
+        bvh.intersect(np.zeros((2, 3)), [[1, 0, 0], [np.nan, 0, 0]])
+    with pytest.raises(ValueError, match="origins: expected shape"):
+        bvh.intersect(np.zeros((2, 4)), np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="same shape"):
+        bvh.intersect(np.zeros((2, 3)), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="tmax: expected a scalar or shape"):
+        bvh.intersect(np.zeros((2, 3)), np.ones((2, 3)), tmax=np.ones(3))
+    with pytest.raises(ValueError, match="tmin: is NaN"):
+        bvh.occluded(np.zeros((2, 3)), np.ones((2, 3)), tmin=np.nan)
+    # broadcasting one origin to many directions
+    h = bvh.intersect([0, 0, 0], np.eye(3))
+    assert (h.prim >= 0).all()
+
+
+def test_float64_input_converted_once():
+    mesh = scenes.icosphere(2)
+    bvh = bvhcl.build(mesh, method=METHODS[0])
+    o, d = rays.random_rays(mesh, 500, seed=9)
+    a = bvh.intersect(o.astype(np.float64), d.astype(np.float64))
+    b = bvh.intersect(o, d)
+    assert (a.prim == b.prim).all() and (a.t == b.t).all()
