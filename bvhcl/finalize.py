@@ -1,9 +1,11 @@
 """Raw builder tree -> canonical BVH (kernels/finalize.cl), shared by every builder.
 
-Bottom-up: parent links, exact bounds from primitive boxes, counts and SAH cost, and
-(when the builder asks) the SAH leaf collapse. Top-down, one launch set per level: the
-breadth-first emit that puts each node's children side by side after it and lays out
-every leaf's primitives contiguously. Then the leaf-ordered triangles for traversal."""
+Bottom-up in one launch: parent links, exact bounds from primitive boxes, counts,
+heights and SAH cost, and (when the builder asks) the SAH leaf collapse. Then the emit:
+for range trees (RawTree.contiguous) the child pairs sorted by parent height are written
+in one launch (one host read); other trees take a breadth-first emit with one launch
+set and one read per level that also lays leaf primitives out contiguously. Last, the
+leaf-ordered triangles for traversal."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -15,10 +17,11 @@ from .builders import LeafPolicy, RawTree
 from .cost import CostModel
 from .device import Timer
 from .geometry import Geometry, gather_triangles
-from .prims import exclusive_scan
+from .prims import exclusive_scan, radix_sort
 
 NODE_DTYPE = np.dtype([("lo", "<f4", (3,)), ("first", "<u4"), ("hi", "<f4", (3,)), ("count", "<u4")])
 assert NODE_DTYPE.itemsize == 32
+MAX_HEIGHT = 255     # range emit sort keys are 8 bits; traversal stacks stop at 256 anyway
 
 
 @dataclass
@@ -33,21 +36,64 @@ class Finalized:
 
 def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
              timer: Timer) -> Finalized:
-    dev, n, n_raw = geom.dev, geom.n, tree.n_raw
+    dev, n_raw = geom.dev, tree.n_raw
     ks = dev.kernels("finalize.cl")
     parent = dev.empty(4 * n_raw)
     dev.run(ks["raw_parents"], n_raw, tree.raw, n_raw, parent, timer=timer, stage="finalize")
     visits = dev.zeros(4 * n_raw)
-    node_box = dev.empty(32 * n_raw)
-    node_count = dev.empty(4 * n_raw)
-    node_cost = dev.empty(4 * n_raw)
-    collapse = dev.empty(n_raw)
-    dev.run(ks["raw_bottom_up"], n_raw, tree.raw, n_raw, tree.prim_order, geom.boxes, parent,
-            visits, node_box, node_count, node_cost, collapse,
+    bu = _BottomUp(dev, n_raw)
+    in_order = tree.boxes_in_order is not None
+    dev.run(ks["raw_bottom_up"], n_raw, tree.raw, n_raw, tree.prim_order,
+            tree.boxes_in_order if in_order else geom.boxes, in_order, parent, visits, bu.box, bu.meta,
             float(cost.traversal_cost), float(cost.intersection_cost),
             policy.leaf_size, policy.max_leaf_size, bool(tree.sah_collapse),
             timer=timer, stage="finalize")
+    if tree.contiguous:
+        nodes, n_nodes, prims, depth = _emit_range(geom, tree, bu, ks, timer)
+    else:
+        nodes, n_nodes, prims, depth = _emit_breadth_first(geom, tree, bu, parent, ks, timer)
+    tris = gather_triangles(dev, geom, prims, timer)
+    host_nodes = dev.read(nodes, NODE_DTYPE, n_nodes)
+    host_prims = dev.read(prims, np.uint32, geom.n)
+    return Finalized(host_nodes, host_prims, nodes, prims, tris, depth)
 
+
+class _BottomUp:
+    """Per raw node results of raw_bottom_up: boxes carrying SAH cost and count in their
+    w lanes, and meta = (range start, height | IS_LEAF)."""
+
+    def __init__(self, dev, n_raw):
+        self.box = dev.empty(32 * n_raw)
+        self.meta = dev.empty(8 * n_raw)
+
+
+def _emit_range(geom, tree, bu, ks, timer):
+    dev, n_raw = geom.dev, tree.n_raw
+    flags = dev.empty(4 * n_raw)
+    dev.run(ks["inner_flags"], n_raw, bu.meta, n_raw, flags, timer=timer, stage="finalize")
+    total = exclusive_scan(dev, flags, n_raw, timer=timer, stage="finalize", read_total=False)
+    depth_buf = dev.empty(4)
+    cl.enqueue_copy(dev.queue, depth_buf, bu.meta, byte_count=4, src_offset=4)   # root's height
+    both = np.empty(2, np.uint32)
+    cl.enqueue_copy(dev.queue, both[:1], total)
+    cl.enqueue_copy(dev.queue, both[1:], depth_buf)
+    n_pairs, depth = int(both[0]), int(both[1]) & 0x7FFFFFFF    # a leaf root has height 0
+    if depth > MAX_HEIGHT:
+        raise RuntimeError(f"tree depth {depth} exceeds {MAX_HEIGHT} (a builder bug)")
+    keys = dev.empty(4 * max(1, n_pairs))
+    lst = dev.empty(4 * max(1, n_pairs))
+    dev.run(ks["pair_keys"], n_raw, bu.meta, flags, n_raw, keys, lst, timer=timer, stage="finalize")
+    _, lst = radix_sort(dev, keys, lst, n_pairs, key_bits=8, timer=timer, stage="finalize")
+    dev.run(ks["pair_slots"], n_pairs, lst, n_pairs, bu.meta, timer=timer, stage="finalize")
+    n_nodes = 1 + 2 * n_pairs
+    nodes = dev.empty(32 * n_nodes)
+    dev.run(ks["emit_pairs"], n_pairs + 1, lst, n_pairs, tree.raw, bu.box, bu.meta, nodes,
+            timer=timer, stage="finalize")
+    return nodes, n_nodes, tree.prim_order, depth
+
+
+def _emit_breadth_first(geom, tree, bu, parent, ks, timer):
+    dev, n, n_raw = geom.dev, geom.n, tree.n_raw
     nodes = dev.empty(32 * n_raw)
     prims = dev.empty(4 * n)
     cap = max(1, n)
@@ -59,18 +105,14 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
     cl.enqueue_copy(dev.queue, st[0], zero)
     base, nf, levels = 0, 1, 0
     while nf:
-        dev.run(ks["emit_flags"], nf, fr[0], nf, tree.raw, collapse, flags, timer=timer,
-                stage="finalize")
+        dev.run(ks["emit_flags"], nf, fr[0], nf, bu.meta, flags, timer=timer, stage="finalize")
         inner = exclusive_scan(dev, flags, nf, timer=timer, stage="finalize")
         dev.run(ks["emit_level"], nf, fr[0], st[0], nf, base, base + nf, flags, tree.raw,
-                collapse, parent, node_box, node_count, tree.prim_order, nodes, prims,
+                bu.meta, parent, bu.box, tree.prim_order, nodes, prims,
                 fr[1], st[1], timer=timer, stage="finalize")
         base += nf
         nf = 2 * inner
         fr.reverse()
         st.reverse()
         levels += 1
-    tris = gather_triangles(dev, geom, prims, timer)
-    host_nodes = dev.read(nodes, NODE_DTYPE, base)
-    host_prims = dev.read(prims, np.uint32, n)
-    return Finalized(host_nodes, host_prims, nodes, prims, tris, levels - 1)
+    return nodes, base, prims, levels - 1

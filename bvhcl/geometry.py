@@ -48,6 +48,14 @@ def reduce_bounds(dev: Device, buf, n: int, timer: Timer, points: bool = False):
         buf, n, kernel = out, groups, ks["reduce_boxes"]
 
 
+def gather_boxes(dev: Device, geom: Geometry, prim_order, timer: Timer, stage: str):
+    """Box[n] in prim_order order (RawTree.boxes_in_order)."""
+    out = dev.empty(32 * geom.n)
+    dev.run(dev.kernels("geometry.cl")["gather_boxes"], geom.n, geom.boxes, prim_order, geom.n,
+            out, timer=timer, stage=stage)
+    return out
+
+
 def gather_triangles(dev: Device, geom: Geometry, prim_order, timer: Timer):
     """Leaf-ordered triangles (three float4 per face), the layout traversal reads."""
     tris = dev.empty(48 * geom.n)

@@ -56,10 +56,11 @@ def radix_sort(dev: Device, keys, values, n: int, key_bits: int = 32, timer: Tim
     v2 = dev.empty(4 * n)
     src_k, src_v, dst_k, dst_v = keys, values, k2, v2
     for shift in range(0, key_bits, 8):
-        dev.run(ks["radix_histogram"], nblocks, src_k, n, shift, block, nblocks, hist,
+        mask = (1 << min(8, key_bits - shift)) - 1     # bits above key_bits are ignored
+        dev.run(ks["radix_histogram"], nblocks, src_k, n, shift, mask, block, nblocks, hist,
                 local=1, timer=timer, stage=stage)
         exclusive_scan(dev, hist, 256 * nblocks, timer=timer, stage=stage, read_total=False)
-        dev.run(ks["radix_scatter"], nblocks, src_k, src_v, n, shift, block, nblocks, hist,
-                dst_k, dst_v, local=1, timer=timer, stage=stage)
+        dev.run(ks["radix_scatter"], nblocks, src_k, src_v, n, shift, mask, block, nblocks,
+                hist, dst_k, dst_v, local=1, timer=timer, stage=stage)
         src_k, src_v, dst_k, dst_v = dst_k, dst_v, src_k, src_v
     return src_k, src_v

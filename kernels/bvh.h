@@ -14,9 +14,16 @@ typedef struct { float4 lo; float4 hi; } Box;
 #define RAW_LEAF 0x80000000u
 #define INVALID_INDEX 0xFFFFFFFFu
 
+/* Plain comparisons, not fmin/fmax: PoCL 3.0 compiles the vector builtins into
+ * out-of-line calls (seen in objdump of its cache), several times slower here. Box data
+ * is never NaN (inputs are validated). */
+inline float4 vmin4(float4 a, float4 b) { return a < b ? a : b; }
+inline float4 vmax4(float4 a, float4 b) { return a > b ? a : b; }
+
 inline float box_area(float4 lo, float4 hi)
 {
-    float4 d = fmax(hi - lo, (float4)(0.0f));
+    float4 d = hi - lo;
+    d = d > (float4)(0.0f) ? d : (float4)(0.0f);
     return 2.0f * (d.x * d.y + d.y * d.z + d.z * d.x);
 }
 
@@ -31,8 +38,8 @@ inline Box box_empty(void)
 inline Box box_union(Box a, Box b)
 {
     Box r;
-    r.lo = fmin(a.lo, b.lo);
-    r.hi = fmax(a.hi, b.hi);
+    r.lo = vmin4(a.lo, b.lo);
+    r.hi = vmax4(a.hi, b.hi);
     return r;
 }
 

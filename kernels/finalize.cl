@@ -1,6 +1,14 @@
-/* Raw builder tree -> canonical BVH: bottom-up bounds, counts and SAH cost (with the
- * optional SAH leaf collapse), then a top-down breadth-first emit that places each
- * node's children side by side after it and lays leaf primitives out contiguously. */
+/* Raw builder tree -> canonical BVH.
+ *
+ * Bottom-up (one launch): exact bounds from primitive boxes, counts, range starts,
+ * heights and SAH cost, with the optional SAH leaf collapse. Then one of two emits:
+ * - range trees (every subtree covers a contiguous range of the builder's primitive
+ *   order: midpoint, SAH builders, LBVH): the child pairs of all inner nodes, ordered by
+ *   decreasing height of their parent (a one-digit radix sort, ties by raw index), are
+ *   written in one launch. A child's height is below its parent's, so every child index
+ *   is greater than its parent's, with no per-level host round trip.
+ * - other trees (PLOC): a top-down breadth-first emit, one launch set per level, that
+ *   also lays each leaf's primitives out contiguously. */
 #include "bvh.h"
 
 kernel void raw_parents(global const uint2 *raw, uint n_raw, global uint *parent)
@@ -15,13 +23,27 @@ kernel void raw_parents(global const uint2 *raw, uint n_raw, global uint *parent
     }
 }
 
-/* One work-item per raw leaf walks towards the root; at each inner node the second
- * child to arrive (atomic visit counter) combines both; the first one stops. */
+/* Per raw node, packed so a child costs two cache-line reads: node_box[x] with the SAH
+ * cost in lo.w and the primitive count in hi.w (uint bits | COUNT_TAG, so the lane is
+ * never a denormal: those make PoCL's vector code several times slower); meta[x] =
+ * (range start, or for kept inner nodes after pair_slots their pair index;
+ * height | IS_LEAF). */
+#define IS_LEAF 0x80000000u
+#define COUNT_TAG 0x40000000u
+inline float pack_count(uint c) { return as_float(c | COUNT_TAG); }
+inline uint unpack_count(float w) { return as_uint(w) & ~COUNT_TAG; }
+
+/* prim_boxes is indexed by face, or by position in prim_order when boxes_in_order.
+ * One work-item per raw leaf walks towards the root; at each inner node the second
+ * child to arrive (atomic visit counter) combines both; the first one stops. A node
+ * collapses into a leaf only when both children are leaves (so a kept inner node is
+ * never swallowed later) and it has at most leaf_size primitives, or at most
+ * max_leaf_size and the SAH says a leaf is no dearer. */
 kernel void raw_bottom_up(global const uint2 *raw, uint n_raw, global const uint *prim_order,
-                          global const Box *prim_boxes, global const uint *parent,
+                          global const Box *prim_boxes, uint boxes_in_order,
+                          global const uint *parent,
                           global volatile uint *visits, global Box *node_box,
-                          global uint *node_count, global float *node_cost,
-                          global uchar *collapse, float trav_cost, float isect_cost,
+                          global uint2 *meta, float trav_cost, float isect_cost,
                           uint leaf_size, uint max_leaf_size, uint do_collapse)
 {
     uint i = get_global_id(0);
@@ -30,11 +52,12 @@ kernel void raw_bottom_up(global const uint2 *raw, uint n_raw, global const uint
     if (!(r.x & RAW_LEAF)) return;
     uint first = r.x & ~RAW_LEAF;
     Box b = box_empty();
-    for (uint k = 0; k < r.y; ++k) b = box_union(b, prim_boxes[prim_order[first + k]]);
+    for (uint k = first; k < first + r.y; ++k)
+        b = box_union(b, prim_boxes[boxes_in_order ? k : prim_order[k]]);
+    b.lo.w = isect_cost * (float)r.y * box_area(b.lo, b.hi);
+    b.hi.w = pack_count(r.y);
     node_box[i] = b;
-    node_count[i] = r.y;
-    node_cost[i] = isect_cost * (float)r.y * box_area(b.lo, b.hi);
-    collapse[i] = 0;
+    meta[i] = (uint2)(first, IS_LEAF);
     uint cur = i;
     for (;;) {
         uint p = parent[cur];
@@ -43,28 +66,95 @@ kernel void raw_bottom_up(global const uint2 *raw, uint n_raw, global const uint
         if (atomic_inc(&visits[p]) == 0) break;
         mem_fence(CLK_GLOBAL_MEM_FENCE);
         uint2 c = raw[p];
-        Box pb = box_union(node_box[c.x], node_box[c.y]);
-        uint cnt = node_count[c.x] + node_count[c.y];
+        Box bl = node_box[c.x], br = node_box[c.y];
+        uint2 ml = meta[c.x], mr = meta[c.y];
+        Box pb = box_union(bl, br);
+        uint cnt = unpack_count(bl.hi.w) + unpack_count(br.hi.w);
         float area = box_area(pb.lo, pb.hi);
-        float inner = trav_cost * area + node_cost[c.x] + node_cost[c.y];
+        float inner = trav_cost * area + bl.lo.w + br.lo.w;
         float leaf = isect_cost * (float)cnt * area;
-        uchar make_leaf = do_collapse &&
-                          (cnt <= leaf_size || (cnt <= max_leaf_size && leaf <= inner));
+        bool make_leaf = do_collapse && (ml.y & mr.y & IS_LEAF) &&
+                         (cnt <= leaf_size || (cnt <= max_leaf_size && leaf <= inner));
+        pb.lo.w = make_leaf ? leaf : inner;
+        pb.hi.w = pack_count(cnt);
         node_box[p] = pb;
-        node_count[p] = cnt;
-        node_cost[p] = make_leaf ? leaf : inner;
-        collapse[p] = make_leaf;
+        uint h = max(ml.y & ~IS_LEAF, mr.y & ~IS_LEAF) + 1;
+        meta[p] = (uint2)(min(ml.x, mr.x), make_leaf ? IS_LEAF : h);
         cur = p;
     }
 }
 
-kernel void emit_flags(global const uint *frontier, uint nf, global const uint2 *raw,
-                       global const uchar *collapse, global uint *flags)
+inline void write_node(global Node *nd, Box b, uint first, uint count)
+{
+    nd->lo[0] = b.lo.x; nd->lo[1] = b.lo.y; nd->lo[2] = b.lo.z;
+    nd->hi[0] = b.hi.x; nd->hi[1] = b.hi.y; nd->hi[2] = b.hi.z;
+    nd->first = first;
+    nd->count = count;
+}
+
+inline bool kept_inner(uint2 m) { return !(m.y & IS_LEAF); }
+
+/* --- range trees ------------------------------------------------------------------ */
+
+kernel void inner_flags(global const uint2 *meta, uint n_raw, global uint *flags)
 {
     uint i = get_global_id(0);
-    if (i >= nf) return;
-    uint x = frontier[i];
-    flags[i] = (!(raw[x].x & RAW_LEAF) && !collapse[x]) ? 1u : 0u;
+    if (i < n_raw) flags[i] = kept_inner(meta[i]) ? 1u : 0u;
+}
+
+/* Compacts the kept inner nodes (scan of inner_flags) with their sort keys: parents of
+ * greater height first. */
+kernel void pair_keys(global const uint2 *meta, global const uint *scanned, uint n_raw,
+                      global uint *keys, global uint *list)
+{
+    uint i = get_global_id(0);
+    if (i >= n_raw) return;
+    uint2 m = meta[i];
+    if (!kept_inner(m)) return;
+    uint k = scanned[i];
+    keys[k] = 255u - m.y;
+    list[k] = i;
+}
+
+/* A kept inner node's range start is no longer needed: its pair index takes the slot. */
+kernel void pair_slots(global const uint *list, uint n_pairs, global uint2 *meta)
+{
+    uint k = get_global_id(0);
+    if (k < n_pairs) meta[list[k]].x = k;
+}
+
+inline void write_child(global Node *nodes, uint idx, uint x, global const Box *node_box,
+                        global const uint2 *meta)
+{
+    Box b = node_box[x];
+    uint2 m = meta[x];
+    if (kept_inner(m)) write_node(nodes + idx, b, 1 + 2 * m.x, 0);
+    else write_node(nodes + idx, b, m.x, unpack_count(b.hi.w));
+}
+
+/* Node 0 is the root; the children of the k-th inner node in key order are nodes
+ * 1 + 2k and 2 + 2k. Work-item n_pairs writes the root. */
+kernel void emit_pairs(global const uint *list, uint n_pairs, global const uint2 *raw,
+                       global const Box *node_box, global const uint2 *meta, global Node *nodes)
+{
+    uint k = get_global_id(0);
+    if (k > n_pairs) return;
+    if (k == n_pairs) {
+        write_child(nodes, 0, 0, node_box, meta);
+        return;
+    }
+    uint2 c = raw[list[k]];
+    write_child(nodes, 1 + 2 * k, c.x, node_box, meta);
+    write_child(nodes, 2 + 2 * k, c.y, node_box, meta);
+}
+
+/* --- other trees: breadth-first emit ------------------------------------------------ */
+
+kernel void emit_flags(global const uint *frontier, uint nf, global const uint2 *meta,
+                       global uint *flags)
+{
+    uint i = get_global_id(0);
+    if (i < nf) flags[i] = kept_inner(meta[frontier[i]]) ? 1u : 0u;
 }
 
 /* Copies the primitives of raw subtree x, left to right, by a stackless walk. */
@@ -88,9 +178,9 @@ inline void emit_subtree_prims(uint x, global const uint2 *raw, global const uin
 
 kernel void emit_level(global const uint *frontier, global const uint *frontier_start, uint nf,
                        uint level_base, uint next_base, global const uint *child_slot,
-                       global const uint2 *raw, global const uchar *collapse,
+                       global const uint2 *raw, global const uint2 *meta,
                        global const uint *parent, global const Box *node_box,
-                       global const uint *node_count, global const uint *prim_order,
+                       global const uint *prim_order,
                        global Node *nodes, global uint *prims_out,
                        global uint *next_frontier, global uint *next_start)
 {
@@ -100,20 +190,15 @@ kernel void emit_level(global const uint *frontier, global const uint *frontier_
     uint start = frontier_start[i];
     uint2 r = raw[x];
     Box b = node_box[x];
-    global Node *nd = nodes + level_base + i;
-    nd->lo[0] = b.lo.x; nd->lo[1] = b.lo.y; nd->lo[2] = b.lo.z;
-    nd->hi[0] = b.hi.x; nd->hi[1] = b.hi.y; nd->hi[2] = b.hi.z;
-    if (!(r.x & RAW_LEAF) && !collapse[x]) {
+    if (kept_inner(meta[x])) {
         uint k = 2 * child_slot[i];
-        nd->first = next_base + k;
-        nd->count = 0;
+        write_node(nodes + level_base + i, b, next_base + k, 0);
         next_frontier[k] = r.x;
         next_start[k] = start;
         next_frontier[k + 1] = r.y;
-        next_start[k + 1] = start + node_count[r.x];
+        next_start[k + 1] = start + unpack_count(node_box[r.x].hi.w);
     } else {
-        nd->first = start;
-        nd->count = node_count[x];
+        write_node(nodes + level_base + i, b, start, unpack_count(b.hi.w));
         emit_subtree_prims(x, raw, parent, prim_order, prims_out, start);
     }
 }

@@ -11,8 +11,8 @@ kernel void prim_bounds(global const float *vertices, global const uint *faces, 
     float4 b = (float4)(vload3(f.y, vertices), 0.0f);
     float4 c = (float4)(vload3(f.z, vertices), 0.0f);
     Box box;
-    box.lo = fmin(fmin(a, b), c);
-    box.hi = fmax(fmax(a, b), c);
+    box.lo = vmin4(vmin4(a, b), c);
+    box.hi = vmax4(vmax4(a, b), c);
     boxes[i] = box;
     centroids[i] = 0.5f * (box.lo + box.hi);
 }
@@ -37,10 +37,18 @@ kernel void reduce_points(global const float4 *points, uint n, uint chunk, globa
     uint end = min(n, begin + chunk);
     Box acc = box_empty();
     for (uint i = begin; i < end; ++i) {
-        acc.lo = fmin(acc.lo, points[i]);
-        acc.hi = fmax(acc.hi, points[i]);
+        acc.lo = vmin4(acc.lo, points[i]);
+        acc.hi = vmax4(acc.hi, points[i]);
     }
     partial[g] = acc;
+}
+
+/* Boxes in a builder's primitive order, so finalize's bottom-up pass streams them. */
+kernel void gather_boxes(global const Box *boxes, global const uint *prim_order, uint n,
+                         global Box *out)
+{
+    uint k = get_global_id(0);
+    if (k < n) out[k] = boxes[prim_order[k]];
 }
 
 /* Vertices of face prim_order[k] as tris[3k .. 3k+2], the layout traversal reads. */
@@ -100,6 +108,35 @@ inline ulong morton_quantise(float4 d, float4 row, ulong max_q)
     return min(convert_ulong_sat(q), max_q);
 }
 
+#if MORTON_BITS <= 32
+/* 32-bit versions for the 30-bit codes: plain uint arithmetic, no 64-bit shifts. */
+inline uint morton_spread3_32(uint x)
+{
+    x &= 0x3FFu;
+    x = (x | x << 16) & 0x030000FFu;
+    x = (x | x << 8) & 0x0300F00Fu;
+    x = (x | x << 4) & 0x030C30C3u;
+    x = (x | x << 2) & 0x09249249u;
+    return x;
+}
+
+inline uint morton_spread2_32(uint x)
+{
+    x &= 0xFFFFu;
+    x = (x | x << 8) & 0x00FF00FFu;
+    x = (x | x << 4) & 0x0F0F0F0Fu;
+    x = (x | x << 2) & 0x33333333u;
+    x = (x | x << 1) & 0x55555555u;
+    return x;
+}
+
+inline uint morton_quantise_32(float4 d, float4 row, uint max_q)
+{
+    float q = d.x * row.x + d.y * row.y + d.z * row.z;
+    return min(convert_uint_sat(q), max_q);
+}
+#endif
+
 /* n_axes live axes (0..3); max_q0..2: the largest quantised value per row. For 2 live
  * axes row 0 has one bit fewer than row 1 when the total is odd (63 = 31 + 32). */
 kernel void morton_codes(global const float4 *centroids, uint n, float4 lo, float4 row0,
@@ -109,16 +146,21 @@ kernel void morton_codes(global const float4 *centroids, uint n, float4 lo, floa
     uint i = get_global_id(0);
     if (i >= n) return;
     float4 d = centroids[i] - lo;
+#if MORTON_BITS <= 32
+    uint q0 = morton_quantise_32(d, row0, (uint)max_q0);
+    uint q1 = morton_quantise_32(d, row1, (uint)max_q1);
+    uint q2 = morton_quantise_32(d, row2, (uint)max_q2);
+    uint c3 = (morton_spread3_32(q0) << 2) | (morton_spread3_32(q1) << 1) | morton_spread3_32(q2);
+    uint c2 = (morton_spread2_32(q0) << 1) | morton_spread2_32(q1);
+    uint code = n_axes == 3 ? c3 : (n_axes == 2 ? c2 : (n_axes == 1 ? q0 : 0u));
+#else
     ulong q0 = morton_quantise(d, row0, max_q0);
     ulong q1 = morton_quantise(d, row1, max_q1);
     ulong q2 = morton_quantise(d, row2, max_q2);
-    ulong code;
-    if (n_axes == 3)
-        code = (morton_spread3(q0) << 2) | (morton_spread3(q1) << 1) | morton_spread3(q2);
-    else if (n_axes == 2)
-        code = (morton_spread2(q0) << 1) | morton_spread2(q1);
-    else
-        code = (n_axes == 1) ? q0 : 0ul;
+    ulong c3 = (morton_spread3(q0) << 2) | (morton_spread3(q1) << 1) | morton_spread3(q2);
+    ulong c2 = (morton_spread2(q0) << 1) | morton_spread2(q1);
+    ulong code = n_axes == 3 ? c3 : (n_axes == 2 ? c2 : (n_axes == 1 ? q0 : 0ul));
+#endif
     codes[i] = (morton_t)code;
     ids[i] = i;
 }

@@ -63,10 +63,11 @@ void scan_exclusive(global const uint *in, uint n, global const uint *block_offs
 }
 
 /* Radix sort, one work-item per block of keys: on a CPU each block is a sequential,
- * cache-friendly loop, and stability is free. 8-bit digits; hist is digit-major
- * ([256][nblocks]) so one exclusive scan yields every block's scatter offsets. */
-kernel void radix_histogram(global const KEY_T *keys, uint n, uint shift, uint block_size,
-                            uint nblocks, global uint *hist)
+ * cache-friendly loop, and stability is free. 8-bit digits (digit_mask drops the bits
+ * above key_bits in the last pass); hist is digit-major ([256][nblocks]) so one
+ * exclusive scan yields every block's scatter offsets. */
+kernel void radix_histogram(global const KEY_T *keys, uint n, uint shift, uint digit_mask,
+                            uint block_size, uint nblocks, global uint *hist)
 {
     uint b = get_global_id(0);
     if (b >= nblocks) return;
@@ -74,12 +75,12 @@ kernel void radix_histogram(global const KEY_T *keys, uint n, uint shift, uint b
     for (uint d = 0; d < 256; ++d) cnt[d] = 0;
     uint begin = b * block_size;
     uint end = min(n, begin + block_size);
-    for (uint i = begin; i < end; ++i) cnt[(uint)(keys[i] >> shift) & 255u]++;
+    for (uint i = begin; i < end; ++i) cnt[(uint)(keys[i] >> shift) & digit_mask]++;
     for (uint d = 0; d < 256; ++d) hist[d * nblocks + b] = cnt[d];
 }
 
 kernel void radix_scatter(global const KEY_T *keys_in, global const uint *vals_in, uint n,
-                          uint shift, uint block_size, uint nblocks,
+                          uint shift, uint digit_mask, uint block_size, uint nblocks,
                           global const uint *offsets, global KEY_T *keys_out,
                           global uint *vals_out)
 {
@@ -91,7 +92,7 @@ kernel void radix_scatter(global const KEY_T *keys_in, global const uint *vals_i
     uint end = min(n, begin + block_size);
     for (uint i = begin; i < end; ++i) {
         KEY_T k = keys_in[i];
-        uint p = off[(uint)(k >> shift) & 255u]++;
+        uint p = off[(uint)(k >> shift) & digit_mask]++;
         keys_out[p] = k;
         vals_out[p] = vals_in[i];
     }

@@ -21,6 +21,8 @@ class RawTree:
     n_raw: int
     prim_order: object       # uint[n]: leaf primitive ranges index into this order
     sah_collapse: bool       # finalize collapses subtrees into leaves where the SAH says so
+    contiguous: bool = True  # every subtree covers a contiguous range of prim_order
+    boxes_in_order: object = None   # optional Box[n] in prim_order order: finalize streams it
     stages: tuple = ()       # stage names this builder reports, in order, for display
 
 
@@ -53,3 +55,7 @@ def get_builder(method: str) -> Builder:
 
 
 from . import midpoint  # noqa: E402,F401  (registers)
+from . import lbvh  # noqa: E402,F401
+from . import sweep_sah  # noqa: E402,F401
+from . import ploc  # noqa: E402,F401
+from . import binned_sah  # noqa: E402,F401

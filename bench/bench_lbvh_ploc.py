@@ -1,0 +1,218 @@
+"""LBVH and PLOC benchmarks, Embree measured in the same run.
+
+1. LBVH build of icosphere(8) (1.31M triangles) against Embree's build, per stage
+   (bounds upload, morton, sort, hierarchy, finalize = bottom-up bounds + SAH collapse
+   + layout + reorder), for morton_bits 30 and 63.
+2. For every mesh in ../shared/meshes (or BVHCL_MESHES): SAH of LBVH and PLOC relative
+   to the best SAH builder registered (sweep_sah, else binned_sah, else midpoint), build
+   times as ratios to Embree's build, and camera-ray Mrays/s of PLOC's tree against
+   binned SAH's.
+3. SAH with morton_bits 30 against 63 on the largest meshes.
+4. PLOC radius 4, 8, 16, 32: build time against SAH ratio (bench/results/ploc_radius.png).
+
+Build times are medians of --runs builds after a warm-up build (compile excluded):
+"wall" is BVH.timings["wall"] (host time of the whole build minus compiles), "device"
+the sum of profiled kernel times. Writes bench/results/lbvh_ploc.md.
+
+    python bench/bench_lbvh_ploc.py [--quick] [--runs 5]"""
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import time
+
+import numpy as np
+
+import bvhcl
+from bvhcl import rays, scenes
+from bvhcl.reference import EmbreeReference
+
+HERE = pathlib.Path(__file__).resolve().parent
+MESH_DIR = pathlib.Path(os.environ.get("BVHCL_MESHES", HERE.parents[1] / "shared" / "meshes"))
+STAGES = ("bounds", "morton", "sort", "hierarchy", "ploc", "finalize")
+
+
+def time_build(mesh, method, runs, **opts):
+    """(median wall s, median device s, median per-stage s, last BVH)."""
+    bvhcl.build(mesh, method=method, **opts)                 # warm-up: compiles
+    walls, devs, stages, bvh = [], [], {}, None
+    for _ in range(runs):
+        bvh = bvhcl.build(mesh, method=method, **opts)
+        walls.append(bvh.timings["wall"])
+        devs.append(bvh.timings["total"])
+        for s in STAGES:
+            if s in bvh.timings:
+                stages.setdefault(s, []).append(bvh.timings[s])
+    return (float(np.median(walls)), float(np.median(devs)),
+            {s: float(np.median(v)) for s, v in stages.items()}, bvh)
+
+
+def embree_build(mesh, runs):
+    return float(np.median([EmbreeReference(mesh).build_seconds for _ in range(runs)]))
+
+
+def camera_mrays(bvh, mesh, size=192, runs=3):
+    o, d = rays.camera_rays(mesh, size, size)
+    bvh.intersect(o, d)                                      # warm-up: compiles
+    ts = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        bvh.intersect(o, d)
+        ts.append(time.perf_counter() - t0)
+    return len(o) / float(np.median(ts)) * 1e-6
+
+
+def ref_method():
+    for m in ("sweep_sah", "binned_sah", "midpoint"):
+        if m in bvhcl.methods():
+            return m
+
+
+def meshes(quick):
+    paths = sorted(p for p in MESH_DIR.glob("*") if p.suffix in (".ply", ".obj", ".stl"))
+    out = []
+    for p in paths:
+        m = bvhcl.Mesh.load(p)
+        out.append((p.stem, m))
+    out.sort(key=lambda x: x[1].n_faces)
+    if quick:
+        out = [x for x in out if x[1].n_faces <= 60_000][:4]
+    return out
+
+
+def section_lbvh(runs, emb_runs, lines):
+    mesh = scenes.icosphere(8)
+    emb = embree_build(mesh, emb_runs)
+    lines += ["## LBVH build, icosphere(8): %d triangles" % mesh.n_faces, "",
+              f"Embree build (median of {emb_runs}): **{emb * 1e3:.0f} ms**; target: LBVH "
+              f"<= 1/8 of it ({emb / 8 * 1e3:.0f} ms).", "",
+              "| morton_bits | " + " | ".join(s for s in STAGES if s != "ploc") +
+              " | device total | wall | wall / Embree | SAH |",
+              "|---:|" + "---:|" * (len(STAGES) + 3)]
+    for bits in (30, 63):
+        wall, dev, st, bvh = time_build(mesh, "lbvh", runs, morton_bits=bits)
+        row = " | ".join(f"{st.get(s, 0) * 1e3:.1f}" for s in STAGES if s != "ploc")
+        lines.append(f"| {bits} | {row} | {dev * 1e3:.1f} | {wall * 1e3:.1f} | "
+                     f"{wall / emb:.3f} (1/{emb / wall:.1f}) | {bvh.stats()['sah']:.2f} |")
+        print(lines[-1], flush=True)
+    lines += ["", "Stage times in ms (device profiling); `bounds` is the triangle upload "
+              "(boxes, centroids) plus the centroid bounds reduction, `finalize` the shared "
+              "bottom-up bounds + SAH collapse + breadth-first layout + triangle reorder.", ""]
+
+
+def section_meshes(mesh_list, runs, emb_runs, lines):
+    ref = ref_method()
+    have_binned = "binned_sah" in bvhcl.methods()
+    lines += [f"## Quality and build time per mesh (SAH relative to `{ref}`)", "",
+              f"| mesh | triangles | SAH {ref} | LBVH SAH ratio | PLOC SAH ratio | "
+              + ("binned SAH ratio | " if have_binned else "") +
+              "Embree build ms | LBVH ms (/Embree) | PLOC ms (/Embree) | "
+              "PLOC Mrays/s | " + ("binned Mrays/s |" if have_binned else ""),
+              "|---|---:|---:|---:|---:|" + ("---:|" if have_binned else "") + "---:|---:|---:|---:|"
+              + ("---:|" if have_binned else "")]
+    ratios = {"lbvh": [], "ploc": [], "binned": [], "lbvh_t": [], "ploc_t": []}
+    for name, mesh in mesh_list:
+        emb = embree_build(mesh, emb_runs)
+        ref_sah = bvhcl.build(mesh, method=ref).stats()["sah"]
+        lw, _, _, lb = time_build(mesh, "lbvh", runs)
+        pw, _, _, pb = time_build(mesh, "ploc", runs)
+        lr, pr = lb.stats()["sah"] / ref_sah, pb.stats()["sah"] / ref_sah
+        ratios["lbvh"].append(lr)
+        ratios["ploc"].append(pr)
+        ratios["lbvh_t"].append(lw / emb)
+        ratios["ploc_t"].append(pw / emb)
+        cells = [name, f"{mesh.n_faces:,}", f"{ref_sah:.2f}", f"{lr:.3f}", f"{pr:.3f}"]
+        if have_binned:
+            bb = bvhcl.build(mesh, method="binned_sah")
+            ratios["binned"].append(bb.stats()["sah"] / ref_sah)
+            cells.append(f"{ratios['binned'][-1]:.3f}")
+        cells += [f"{emb * 1e3:.1f}", f"{lw * 1e3:.1f} ({lw / emb:.2f})",
+                  f"{pw * 1e3:.1f} ({pw / emb:.2f})", f"{camera_mrays(pb, mesh):.2f}"]
+        if have_binned:
+            cells.append(f"{camera_mrays(bb, mesh):.2f}")
+        lines.append("| " + " | ".join(cells) + " |")
+        print(lines[-1], flush=True)
+    g = {k: float(np.exp(np.mean(np.log(v)))) for k, v in ratios.items() if v}
+    lines += ["", "Geometric means: " + ", ".join(f"{k} {v:.3f}" for k, v in g.items()) +
+              " (`_t`: build time / Embree build). Mrays/s: 192x192 camera rays, closest hit, "
+              "this device.", ""]
+
+
+def section_bits(mesh_list, lines):
+    """SAH with 30- and 63-bit Morton codes (the morton_bits default's evidence)."""
+    lines += ["## morton_bits: SAH with 30 vs 63 bits", "",
+              "| mesh | LBVH 30 | LBVH 63 | PLOC 30 | PLOC 63 |", "|---|---:|---:|---:|---:|"]
+    for name, mesh in mesh_list:
+        sah = [bvhcl.build(mesh, method=m, morton_bits=b).stats()["sah"]
+               for m in ("lbvh", "ploc") for b in (30, 63)]
+        lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in sah) + " |")
+        print(lines[-1], flush=True)
+    lines.append("")
+
+
+def section_radius(mesh_list, runs, lines, png):
+    ref = ref_method()
+    radii = (4, 8, 16, 32)
+    lines += [f"## PLOC radius: build time against SAH (relative to `{ref}`)", "",
+              "| mesh | " + " | ".join(f"r={r} ms / SAH ratio" for r in radii) + " |",
+              "|---|" + "---:|" * len(radii)]
+    pts = {}
+    for name, mesh in mesh_list:
+        ref_sah = bvhcl.build(mesh, method=ref).stats()["sah"]
+        row = []
+        for r in radii:
+            wall, _, _, b = time_build(mesh, "ploc", runs, radius=r)
+            s = b.stats()["sah"] / ref_sah
+            pts.setdefault(name, []).append((wall * 1e3, s))
+            row.append(f"{wall * 1e3:.1f} / {s:.3f}")
+        lines.append(f"| {name} ({mesh.n_faces:,}) | " + " | ".join(row) + " |")
+        print(lines[-1], flush=True)
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for name, p in pts.items():
+        x, y = zip(*p)
+        ax.plot(x, y, "o-", label=name)
+        for (xi, yi), r in zip(p, radii):
+            ax.annotate(f"r={r}", (xi, yi), textcoords="offset points", xytext=(3, 3), fontsize=7)
+    ax.set_xscale("log")
+    ax.set_xlabel("PLOC build time, wall (ms, log scale)")
+    ax.set_ylabel(f"SAH cost / SAH of {ref} (ratio)")
+    ax.set_title("PLOC: search radius trade-off")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    lines += ["", f"Plot: `{png.name}`.", ""]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="3 runs, four small meshes")
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--out", default=str(HERE / "results" / "lbvh_ploc.md"))
+    a = ap.parse_args(argv)
+    runs = 3 if a.quick else a.runs
+    emb_runs = 1 if a.quick else 3
+    out = pathlib.Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    dev = bvhcl.get_device()
+    lines = ["# LBVH and PLOC", "", f"Device: {dev.name}. Medians of {runs} builds after a "
+             "warm-up; Embree measured in the same run. Command: `python bench/bench_lbvh_ploc.py"
+             + (" --quick" if a.quick else "") + "`.", ""]
+    t0 = time.perf_counter()
+    section_lbvh(runs, emb_runs, lines)
+    ml = meshes(a.quick)
+    section_meshes(ml, runs, emb_runs, lines)
+    big = [x for x in ml if x[1].n_faces >= 20_000][-5:] or ml[-2:]
+    section_bits(big[-2:] if a.quick else big, lines)
+    section_radius(big[-2:] if a.quick else big, runs, lines, out.parent / "ploc_radius.png")
+    lines.append(f"Total bench time {time.perf_counter() - t0:.0f} s.")
+    out.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

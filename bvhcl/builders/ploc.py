@@ -1,0 +1,76 @@
+"""method="ploc": parallel locally-ordered clustering (Meister & Bittner 2018) on the
+device (kernels/ploc.cl). Primitives in Morton order (shared with LBVH) are the first
+clusters; each iteration every cluster finds its nearest neighbour among `radius`
+clusters on either side (surface area of the merged box), mutual nearest neighbours
+merge and one prefix scan compacts the survivors. Then the shared SAH leaf collapse.
+
+Options: radius (8), 1..64: search window on either side. Measured on the large shared
+meshes (bench/bench_lbvh_ploc.py, plot bench/results/ploc_radius.png): 16 lowers the
+SAH by 0-2.5% for 1.3-2x the build time, 4 raises it by 1-3%; 8 is the default.
+morton_bits (30): the initial order, as for LBVH.
+
+Host round trips: the live count stays on the device; the host queues `SYNC_EVERY`
+iterations and then reads 8 bytes to learn the new count (the launch size of the next
+batch) and whether the batch merged anything (if not, the next iteration forces a
+merge, so degenerate inputs always terminate). Once at most `TAIL` clusters are left,
+one single-work-item launch runs the remaining iterations (same rule, same tree): the
+last ~25 iterations would otherwise cost ~5 launches each for little work."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..prims import exclusive_scan
+from . import RawTree, register
+from .lbvh import sorted_morton
+
+SYNC_EVERY = 3
+TAIL = 2048         # at most this many clusters left: one sequential launch finishes
+NN_CHUNK = 64       # kernels/ploc.cl: clusters per work-item of the neighbour search
+RADIUS_MAX = 64
+
+
+def check_radius(radius):
+    if isinstance(radius, bool) or not isinstance(radius, (int, np.integer)) \
+            or not 1 <= radius <= RADIUS_MAX:
+        raise ValueError(f"radius: expected an integer in [1, {RADIUS_MAX}], got {radius!r}")
+    return int(radius)
+
+
+@register("ploc", "parallel locally-ordered clustering over Morton order (SAH-like quality)",
+          radius=8, morton_bits=30)
+def build_ploc(geom, policy, cost, timer, radius=8, morton_bits=30):
+    radius = check_radius(radius)
+    dev, n = geom.dev, geom.n
+    _, order = sorted_morton(geom, morton_bits, timer)
+    ks = dev.kernels("ploc.cl", RADIUS=radius)
+    raw = dev.empty(8 * (2 * n - 1))
+    node = [dev.empty(4 * n), dev.empty(4 * n)]
+    box = [dev.empty(32 * n), dev.empty(32 * n)]
+    state = [dev.empty(8), dev.empty(8)]
+    nn = dev.empty(4 * n)
+    flags = dev.empty(4 * 2 * n)
+    dev.run(ks["ploc_init"], n, geom.boxes, order, n, raw, node[0], box[0], state[0],
+            timer=timer, stage="ploc")
+    m, force = n, False
+    while m > TAIL:
+        cap = m                      # a bound on the live count for this batch
+        for _ in range(SYNC_EVERY):
+            dev.run(ks["ploc_nearest"], (cap + NN_CHUNK - 1) // NN_CHUNK, box[0],
+                    state[0], force, nn, local=16, timer=timer, stage="ploc")
+            force = False
+            dev.run(ks["ploc_flags"], cap, nn, state[0], cap, flags, timer=timer, stage="ploc")
+            total = exclusive_scan(dev, flags, 2 * cap, timer=timer, stage="ploc",
+                                   read_total=False)
+            dev.run(ks["ploc_compact"], cap, nn, state[0], cap, flags, total, node[0], box[0],
+                    raw, node[1], box[1], state[1], timer=timer, stage="ploc")
+            node.reverse()
+            box.reverse()
+            state.reverse()
+        live = int(dev.read(state[0], np.uint32, 2)[0])
+        force = live == m            # a whole batch without a merge: force one
+        m = live
+    if m > 1:
+        dev.run(ks["ploc_finish"], 1, node[0], box[0], state[0], nn, raw, local=1,
+                timer=timer, stage="ploc")
+    return RawTree(raw, 2 * n - 1, order, sah_collapse=True, contiguous=False,
+                   stages=("bounds", "morton", "sort", "ploc", "finalize"))

@@ -1,0 +1,441 @@
+/* Binned SAH, built level by level (large nodes) and then one subtree per work-item
+ * (small nodes). BINS bins per axis over the node's centroid bounds; bin k holds the
+ * centroids c with (int)((c - lo) * scale) == k, clamped to [0, BINS - 1].
+ *
+ * Primitive records are moved by every partition, so each pass streams through
+ * contiguous memory instead of gathering boxes at random. A record is the primitive's
+ * Box with its id in lo.w (as Embree's PrimRef does, see ID_TAG); its centroid is the
+ * box centre, which is how geometry.cl defines centroids.
+ *
+ * Large-node phase, per level: a node's primitive range is cut into tasks of a fixed
+ * size; bin_tasks bins each task sequentially (private bins, no atomics) into per-task
+ * partial bins; split_large (one work-item per node) merges its tasks' bins, picks the
+ * split and gives every task its left/right output offsets, so partition_tasks is a
+ * stable out-of-place partition without scans; it also reduces each task's left and
+ * right centroid bounds, which emit_children merges into the children's bounds.
+ *
+ * Small-node phase: build_small builds a whole subtree (<= the small threshold) in one
+ * work-item with an explicit stack, binning and partitioning in place: a sequential
+ * loop per node, which is what a CPU runs fastest. Its nodes wait in scratch until
+ * place_small numbers them (a scan over the subtrees' node counts).
+ *
+ * Costs are unnormalised: split = C_t*A + C_i*(A_L*N_L + A_R*N_R), leaf = C_i*N*A. */
+#include "bvh.h"
+
+/* PoCL 3.0 here compiles fmin/fmax/clamp on vectors to out-of-line calls (seen in the
+ * kernel cache's objdump), which made these loops several times slower: plain
+ * compares inline to minps/maxps. No NaN reaches them (the mesh check rejects NaN). */
+inline float4 vmin(float4 a, float4 b) { return a < b ? a : b; }
+inline float4 vmax(float4 a, float4 b) { return a > b ? a : b; }
+inline Box bunion(Box a, Box b)
+{
+    Box r;
+    r.lo = vmin(a.lo, b.lo);
+    r.hi = vmax(a.hi, b.hi);
+    return r;
+}
+inline float box_sa(float4 lo, float4 hi)
+{
+    float4 d = vmax(hi - lo, (float4)(0.0f));
+    return 2.0f * (d.x * d.y + d.y * d.z + d.z * d.x);
+}
+
+#ifndef BINS
+#define BINS 32
+#endif
+#define AXIS_MEDIAN 3u
+#define STACK 128      /* > depth guard + log2(largest small subtree) */
+
+inline float4 axis_scale(Box cb, uint nbins)
+{
+    /* Zero (skipped) for an axis without extent or one too thin to divide. */
+    float4 ext = cb.hi - cb.lo;
+    float4 s = (float)nbins * (1.0f - 1.0e-6f) / ext;
+    return (float4)(ext.x > 0.0f && s.x < INFINITY ? s.x : 0.0f,
+                    ext.y > 0.0f && s.y < INFINITY ? s.y : 0.0f,
+                    ext.z > 0.0f && s.z < INFINITY ? s.z : 0.0f, 0.0f);
+}
+
+inline float4 centre(Box b) { return 0.5f * (b.lo + b.hi); }
+/* Ids are stored as normal floats in [2, 4) (bit 30 set): arithmetic on denormal w
+ * lanes would cost a microcode assist per operation. Limits n to 2^30. */
+#define ID_TAG 0x40000000u
+inline uint rec_id(Box b) { return as_uint(b.lo.w) & ~ID_TAG; }
+
+inline uint bin_of(float c, float lo, float scale, uint nbins)
+{
+    int k = (int)((c - lo) * scale);
+    return (uint)(k < 0 ? 0 : (k > (int)nbins - 1 ? (int)nbins - 1 : k));
+}
+
+/* Cheaper, or as cheap and more balanced (equal costs then split near the median). */
+inline int better(float cost, uint imbalance, float best, uint best_imbalance)
+{
+    return cost < best || (cost == best && imbalance < best_imbalance);
+}
+
+/* ---------------------------------------------------------------- large-node phase */
+
+kernel void bin_tasks(uint ntask, global const uint *t_node, global const uint *t_begin,
+                      global const uint *t_end, global const Box *f_cb,
+                      global const Box *boxes, global Box *part_bins, global uint *part_cnt)
+{
+    uint t = get_global_id(0);
+    if (t >= ntask) return;
+    Box cb = f_cb[t_node[t]];
+    float4 s = axis_scale(cb, BINS);
+    Box bins[3 * BINS];
+    Box e = box_empty();
+    const float4 one = (float4)(0.0f, 0.0f, 0.0f, 1.0f);
+    for (uint k = 0; k < 3 * BINS; ++k) bins[k] = e;
+    uint end = t_end[t];
+    for (uint p = t_begin[t]; p < end; ++p) {
+        Box b = boxes[p];
+        float4 c = centre(b);
+        uint k0 = bin_of(c.x, cb.lo.x, s.x, BINS);
+        uint k1 = BINS + bin_of(c.y, cb.lo.y, s.y, BINS);
+        uint k2 = 2 * BINS + bin_of(c.z, cb.lo.z, s.z, BINS);
+        b.lo.w = 0.0f; b.hi.w = 0.0f;      /* count in hi.w (exact: tasks < 2^24) */
+        bins[k0].lo = vmin(bins[k0].lo, b.lo); bins[k0].hi = vmax(bins[k0].hi, b.hi) + one;
+        bins[k1].lo = vmin(bins[k1].lo, b.lo); bins[k1].hi = vmax(bins[k1].hi, b.hi) + one;
+        bins[k2].lo = vmin(bins[k2].lo, b.lo); bins[k2].hi = vmax(bins[k2].hi, b.hi) + one;
+    }
+    global Box *out = part_bins + (size_t)t * 3 * BINS;
+    global uint *outc = part_cnt + (size_t)t * 3 * BINS;
+    for (uint k = 0; k < 3 * BINS; ++k) { out[k] = bins[k]; outc[k] = (uint)bins[k].hi.w; }
+}
+
+/* One work-item per large node: merge task bins, choose the split (nodes here are
+ * larger than max_leaf_size, so they always split), write the raw node, both children
+ * (raw slots next_base + 2i, +1) and each task's partition offsets. */
+kernel void split_large(uint nf, global const uint *f_node, global const uint *f_begin,
+                        global const uint *f_end, global const Box *f_cb,
+                        global const uint *f_task_first, global const uint *t_end,
+                        global const Box *part_bins, global const uint *part_cnt,
+                        float trav_cost, float isect_cost, uint force_median,
+                        uint next_base, global uint2 *raw, global uint *s_axis,
+                        global uint *s_bin, global uint *t_loff, global uint *t_roff,
+                        global uint *ch_node, global uint *ch_begin, global uint *ch_end)
+{
+    uint i = get_global_id(0);
+    if (i >= nf) return;
+    uint b = f_begin[i], e = f_end[i], m = e - b;
+    uint t0 = f_task_first[i];
+    Box cb = f_cb[i];
+    float4 s = axis_scale(cb, BINS);
+    Box bins[3 * BINS];
+    uint cnt[3 * BINS];
+    Box em = box_empty();
+    for (uint k = 0; k < 3 * BINS; ++k) { bins[k] = em; cnt[k] = 0; }
+    for (uint t = t0;; ++t) {
+        global const Box *pb = part_bins + (size_t)t * 3 * BINS;
+        global const uint *pc = part_cnt + (size_t)t * 3 * BINS;
+        for (uint k = 0; k < 3 * BINS; ++k) { bins[k] = bunion(bins[k], pb[k]); cnt[k] += pc[k]; }
+        if (t_end[t] >= e) break;
+    }
+    float best = INFINITY;
+    uint best_imb = 0xFFFFFFFFu, axis = AXIS_MEDIAN, split = 0, n_left = m / 2;
+    for (uint a = 0; a < 3; ++a) {
+        if (axis_of(s, a) == 0.0f) continue;
+        const Box *ab = bins + a * BINS;
+        const uint *ac = cnt + a * BINS;
+        float right_area[BINS];
+        Box acc = box_empty();
+        for (uint k = BINS - 1; k > 0; --k) {
+            acc.lo = vmin(acc.lo, ab[k].lo); acc.hi = vmax(acc.hi, ab[k].hi);
+            right_area[k] = box_sa(acc.lo, acc.hi);
+        }
+        Box left = box_empty();
+        uint nl = 0;
+        for (uint k = 1; k < BINS; ++k) {
+            left.lo = vmin(left.lo, ab[k - 1].lo); left.hi = vmax(left.hi, ab[k - 1].hi);
+            nl += ac[k - 1];
+            if (nl == 0 || nl == m) continue;
+            float c = box_sa(left.lo, left.hi) * (float)nl + right_area[k] * (float)(m - nl);
+            uint imb = 2 * nl > m ? 2 * nl - m : m - 2 * nl;
+            if (better(c, imb, best, best_imb)) {
+                best = c; best_imb = imb; axis = a; split = k; n_left = nl;
+            }
+        }
+    }
+    if (force_median) { axis = AXIS_MEDIAN; n_left = m / 2; }
+    s_axis[i] = axis;
+    s_bin[i] = split;
+    uint c = next_base + 2 * i;
+    raw[f_node[i]] = (uint2)(c, c + 1);
+    if (axis != AXIS_MEDIAN) {
+        /* Stable partition offsets: the left (right) outputs of earlier tasks first. */
+        uint lo_off = b, ro_off = b + n_left;
+        for (uint t = t0;; ++t) {
+            global const uint *pc = part_cnt + (size_t)t * 3 * BINS + axis * BINS;
+            uint tl = 0;
+            for (uint k = 0; k < split; ++k) tl += pc[k];
+            uint tn = 0;
+            for (uint k = 0; k < BINS; ++k) tn += pc[k];
+            t_loff[t] = lo_off; t_roff[t] = ro_off;
+            lo_off += tl; ro_off += tn - tl;
+            if (t_end[t] >= e) break;
+        }
+    }
+    ch_node[2 * i] = c;         ch_begin[2 * i] = b;              ch_end[2 * i] = b + n_left;
+    ch_node[2 * i + 1] = c + 1; ch_begin[2 * i + 1] = b + n_left; ch_end[2 * i + 1] = e;
+}
+
+kernel void partition_tasks(uint ntask, global const uint *t_node, global const uint *t_begin,
+                            global const uint *t_end, global const Box *f_cb,
+                            global const uint *s_axis, global const uint *s_bin,
+                            global const uint *t_loff, global const uint *t_roff,
+                            global const Box *box_in, global Box *box_out, global Box *t_cb)
+{
+    uint t = get_global_id(0);
+    if (t >= ntask) return;
+    uint f = t_node[t];
+    uint axis = s_axis[f], end = t_end[t];
+    if (axis == AXIS_MEDIAN) {         /* order kept: the halves are position ranges */
+        for (uint p = t_begin[t]; p < end; ++p) box_out[p] = box_in[p];
+        return;
+    }
+    Box cb = f_cb[f];
+    float lo = axis_of(cb.lo, axis), sc = axis_of(axis_scale(cb, BINS), axis);
+    uint split = s_bin[f];
+    uint l = t_loff[t], r = t_roff[t];
+    Box lcb = box_empty(), rcb = box_empty();
+    for (uint p = t_begin[t]; p < end; ++p) {
+        Box b = box_in[p];
+        float4 c = centre(b);
+        int left = bin_of(axis_of(c, axis), lo, sc, BINS) < split;
+        box_out[left ? l : r] = b;
+        if (left) { lcb.lo = vmin(lcb.lo, c); lcb.hi = vmax(lcb.hi, c); }
+        else      { rcb.lo = vmin(rcb.lo, c); rcb.hi = vmax(rcb.hi, c); }
+        l += left;
+        r += 1 - left;
+    }
+    t_cb[2 * t] = lcb;
+    t_cb[2 * t + 1] = rcb;
+}
+
+/* Children larger than the small threshold form the next level; the rest go to the
+ * small list. One exclusive scan of these flags places both: a small child's slot is
+ * its index minus the large children before it. */
+kernel void classify_children(uint nc, global const uint *ch_begin, global const uint *ch_end,
+                              uint small_max, global uint *large_flag)
+{
+    uint j = get_global_id(0);
+    if (j < nc) large_flag[j] = ch_end[j] - ch_begin[j] > small_max;
+}
+
+kernel void emit_children(uint nc, global const uint *ch_node, global const uint *ch_begin,
+                          global const uint *ch_end, global const Box *p_cb,
+                          global const uint *p_task_first, global const uint *s_axis,
+                          global const uint *t_end, global const Box *t_cb,
+                          uint small_max, global const uint *large_slot, uint small_base,
+                          uint info, uint task_size, global uint *f_node, global uint *f_begin,
+                          global uint *f_end, global Box *f_cb, global uint *f_ntask,
+                          global uint *sm_node, global uint *sm_begin, global uint *sm_end,
+                          global Box *sm_cb, global uint *sm_info)
+{
+    uint j = get_global_id(0);
+    if (j >= nc) return;
+    uint b = ch_begin[j], e = ch_end[j];
+    uint i = j / 2, side = j & 1u;
+    Box cb = p_cb[i];               /* median split: the halves keep the parent's bounds */
+    if (s_axis[i] != AXIS_MEDIAN) {
+        uint pe = ch_end[2 * i + 1];
+        cb = box_empty();
+        for (uint t = p_task_first[i];; ++t) {
+            cb = bunion(cb, t_cb[2 * t + side]);
+            if (t_end[t] >= pe) break;
+        }
+    }
+    if (e - b > small_max) {
+        uint k = large_slot[j];
+        f_node[k] = ch_node[j]; f_begin[k] = b; f_end[k] = e; f_cb[k] = cb;
+        f_ntask[k] = (e - b + task_size - 1) / task_size;
+    } else {
+        uint k = small_base + j - large_slot[j];
+        sm_node[k] = ch_node[j]; sm_begin[k] = b; sm_end[k] = e; sm_cb[k] = cb;
+        sm_info[k] = info;
+    }
+}
+
+kernel void expand_tasks(uint nf, global const uint *f_begin, global const uint *f_end,
+                         global const uint *f_task_first, uint task_size, global uint *t_node,
+                         global uint *t_begin, global uint *t_end)
+{
+    uint i = get_global_id(0);
+    if (i >= nf) return;
+    uint t = f_task_first[i], e = f_end[i];
+    for (uint p = f_begin[i]; p < e; p += task_size, ++t) {
+        t_node[t] = i; t_begin[t] = p; t_end[t] = min(e, p + task_size);
+    }
+}
+
+/* ---------------------------------------------------------------- small-node phase */
+
+typedef struct { uint slot, begin, end, depth; float4 clo, chi; } Entry;
+
+kernel void build_small(uint ns, global const uint *sm_node, global const uint *sm_begin,
+                        global const uint *sm_end, global const Box *sm_cb,
+                        global const uint *sm_info, global Box *boxes, global Box *boxes1,
+                        global uint *prim_order, uint leaf_size, uint max_leaf_size,
+                        float trav_cost, float isect_cost, uint depth_guard,
+                        global uint *n_desc)
+{
+    uint w = get_global_id(0);
+    if (w >= ns) return;
+    uint rb = sm_begin[w], re = sm_end[w];
+    uint info = sm_info[w];   /* bit 0: the range's records are in boxes1; above: depth */
+    if (info & 1u)            /* all final records in boxes: finalize streams them */
+        for (uint p = rb; p < re; ++p) boxes[p] = boxes1[p];
+    /* Local node slots: 0 is the subtree root, 1.. its descendants (< 2m in all). They
+     * live in boxes1's 32m bytes of this range, which nothing reads any more. */
+    global uint2 *loc = (global uint2 *)(boxes1 + rb);
+    uint used = 1;
+    Entry stack[STACK];
+    uint sp = 0;
+    Box rcb = sm_cb[w];
+    stack[sp].slot = 0; stack[sp].begin = rb; stack[sp].end = re; stack[sp].depth = info >> 1;
+    stack[sp].clo = rcb.lo; stack[sp].chi = rcb.hi; ++sp;
+    Box bins[3 * BINS];
+    uint cnt[3 * BINS];
+    while (sp) {
+        Entry en = stack[--sp];
+        uint b = en.begin, e = en.end, m = e - b;
+        if (m <= leaf_size) { loc[en.slot] = (uint2)(RAW_LEAF | b, m); continue; }
+        Box cb; cb.lo = en.clo; cb.hi = en.chi;
+        /* Fewer bins in small nodes (max(4, m/4) below 4*BINS primitives): evaluating
+         * the bins would otherwise cost more than binning, at no measurable quality. */
+        uint nb = m / 4 > 4 ? m / 4 : 4;
+        nb = nb < BINS ? nb : BINS;
+        float4 s = axis_scale(cb, nb);
+        Box em = box_empty();
+        const float4 one = (float4)(0.0f, 0.0f, 0.0f, 1.0f);
+        for (uint k = 0; k < 3 * nb; ++k) bins[k] = em;
+        for (uint p = b; p < e; ++p) {
+            Box bx = boxes[p];
+            float4 c = centre(bx);
+            uint k0 = bin_of(c.x, cb.lo.x, s.x, nb);
+            uint k1 = nb + bin_of(c.y, cb.lo.y, s.y, nb);
+            uint k2 = 2 * nb + bin_of(c.z, cb.lo.z, s.z, nb);
+            bx.lo.w = 0.0f; bx.hi.w = 0.0f;   /* count in hi.w (exact: m < 2^24) */
+            bins[k0].lo = vmin(bins[k0].lo, bx.lo); bins[k0].hi = vmax(bins[k0].hi, bx.hi) + one;
+            bins[k1].lo = vmin(bins[k1].lo, bx.lo); bins[k1].hi = vmax(bins[k1].hi, bx.hi) + one;
+            bins[k2].lo = vmin(bins[k2].lo, bx.lo); bins[k2].hi = vmax(bins[k2].hi, bx.hi) + one;
+        }
+        for (uint k = 0; k < 3 * nb; ++k) cnt[k] = (uint)bins[k].hi.w;
+        float best = INFINITY, parent_area = 0.0f;
+        uint best_imb = 0xFFFFFFFFu, axis = AXIS_MEDIAN, split = 0;
+        for (uint a = 0; a < 3; ++a) {
+            if (axis_of(s, a) == 0.0f) continue;
+            const Box *ab = bins + a * nb;
+            const uint *ac = cnt + a * nb;
+            float right_area[BINS];
+            Box acc = box_empty();
+            for (uint k = nb - 1; k > 0; --k) {
+                acc = bunion(acc, ab[k]);
+                right_area[k] = box_sa(acc.lo, acc.hi);
+            }
+            acc = bunion(acc, ab[0]);
+            parent_area = box_sa(acc.lo, acc.hi);
+            Box left = box_empty();
+            uint nl = 0;
+            for (uint k = 1; k < nb; ++k) {
+                left = bunion(left, ab[k - 1]);
+                nl += ac[k - 1];
+                if (nl == 0 || nl == m) continue;
+                float c = box_sa(left.lo, left.hi) * (float)nl + right_area[k] * (float)(m - nl);
+                uint imb = 2 * nl > m ? 2 * nl - m : m - 2 * nl;
+                if (better(c, imb, best, best_imb)) { best = c; best_imb = imb; axis = a; split = k; }
+            }
+        }
+        if (axis != AXIS_MEDIAN && m <= max_leaf_size &&
+            trav_cost * parent_area + isect_cost * best >= isect_cost * (float)m * parent_area) {
+            loc[en.slot] = (uint2)(RAW_LEAF | b, m);
+            continue;
+        }
+        if (en.depth >= depth_guard) axis = AXIS_MEDIAN;
+        uint mid;
+        Box lcb = cb, rcb2 = cb;
+        if (axis == AXIS_MEDIAN) {
+            /* All centroids coincide (or the depth guard fired): object median. */
+            if (m <= max_leaf_size) { loc[en.slot] = (uint2)(RAW_LEAF | b, m); continue; }
+            mid = b + m / 2;
+            if (en.depth >= depth_guard) {   /* halves of unequal centroids: exact bounds */
+                lcb = box_empty(); rcb2 = box_empty();
+                for (uint p = b; p < e; ++p) {
+                    float4 c = centre(boxes[p]);
+                    if (p < mid) { lcb.lo = vmin(lcb.lo, c); lcb.hi = vmax(lcb.hi, c); }
+                    else         { rcb2.lo = vmin(rcb2.lo, c); rcb2.hi = vmax(rcb2.hi, c); }
+                }
+            }
+        } else {
+            float lo = axis_of(cb.lo, axis), sc = axis_of(s, axis);
+            lcb = box_empty(); rcb2 = box_empty();
+            uint l = b, r = e;   /* Hoare, in place: [b, l) left, [r, e) right */
+            for (;;) {
+                float4 cl = (float4)(0.0f), cr = (float4)(0.0f);
+                while (l < r) {
+                    cl = centre(boxes[l]);
+                    if (bin_of(axis_of(cl, axis), lo, sc, nb) >= split) break;
+                    lcb.lo = vmin(lcb.lo, cl); lcb.hi = vmax(lcb.hi, cl);
+                    ++l;
+                }
+                while (l < r) {
+                    cr = centre(boxes[r - 1]);
+                    if (bin_of(axis_of(cr, axis), lo, sc, nb) < split) break;
+                    rcb2.lo = vmin(rcb2.lo, cr); rcb2.hi = vmax(rcb2.hi, cr);
+                    --r;
+                }
+                if (l >= r) break;
+                /* [l] belongs right, [r - 1] left: swap them */
+                --r;
+                Box bl = boxes[l];
+                boxes[l] = boxes[r];
+                boxes[r] = bl;
+                lcb.lo = vmin(lcb.lo, cr); lcb.hi = vmax(lcb.hi, cr);
+                rcb2.lo = vmin(rcb2.lo, cl); rcb2.hi = vmax(rcb2.hi, cl);
+                ++l;
+            }
+            mid = l;
+        }
+        uint cs = used;
+        used += 2;
+        loc[en.slot] = (uint2)(cs, cs + 1);
+        stack[sp].slot = cs + 1; stack[sp].begin = mid; stack[sp].end = e;
+        stack[sp].depth = en.depth + 1; stack[sp].clo = rcb2.lo; stack[sp].chi = rcb2.hi; ++sp;
+        stack[sp].slot = cs; stack[sp].begin = b; stack[sp].end = mid;
+        stack[sp].depth = en.depth + 1; stack[sp].clo = lcb.lo; stack[sp].chi = lcb.hi; ++sp;
+    }
+    for (uint p = rb; p < re; ++p) prim_order[p] = rec_id(boxes[p]);
+    n_desc[w] = used - 1;      /* place_small copies the subtree once these are scanned */
+}
+
+/* Copies each small subtree's nodes into the raw tree: the root to its existing slot,
+ * the descendants to slots base + 1.. where base + 1 = next_node + the scanned
+ * descendant counts of the subtrees before it. Deterministic numbering: finalize's
+ * layout depends on raw numbering, so builds must not number by atomics. */
+kernel void place_small(uint ns, global const uint *sm_node, global const uint *sm_begin,
+                        global const Box *boxes1, global const uint *desc_first,
+                        global const uint *n_desc, uint next_node, global uint2 *raw)
+{
+    uint w = get_global_id(0);
+    if (w >= ns) return;
+    global const uint2 *loc = (global const uint2 *)(boxes1 + sm_begin[w]);
+    uint base = next_node + desc_first[w] - 1;
+    uint used = n_desc[w] + 1;
+    for (uint k = 0; k < used; ++k) {
+        uint2 r = loc[k];
+        if (!(r.x & RAW_LEAF)) r += (uint2)(base);
+        raw[k == 0 ? sm_node[w] : base + k] = r;
+    }
+}
+
+/* Records of the primitives in their original order: the build's starting point. */
+kernel void init_records(uint n, global const Box *boxes, global Box *rec)
+{
+    uint i = get_global_id(0);
+    if (i >= n) return;
+    Box b = boxes[i];
+    b.lo.w = as_float(i | ID_TAG);
+    rec[i] = b;
+}

@@ -1,0 +1,218 @@
+/* PLOC (Meister & Bittner 2018): parallel locally-ordered clustering.
+ * Clusters live in Morton order; each iteration every cluster finds its nearest
+ * neighbour within RADIUS positions on either side (distance: surface area of the
+ * merged box; ties broken by position, so the result is deterministic), mutual
+ * nearest neighbours merge, and a prefix scan compacts the survivors in order.
+ *
+ * The live cluster count and the next free raw node index sit on the device (state[0],
+ * state[1]), so the host can queue several iterations without reading anything back:
+ * every launch covers the last count the host knows (an upper bound) and work-items at
+ * or beyond the live count only write the zero flags the scan needs. Raw inner nodes are
+ * allocated downwards from n - 2, so the last merge (the root) is raw node 0; the leaves
+ * are raw nodes n - 1 .. 2n - 2 in Morton order. */
+#include "bvh.h"
+
+inline float8 vmin8(float8 a, float8 b) { return a < b ? a : b; }   /* see bvh.h vmin4 */
+inline float8 vmax8(float8 a, float8 b) { return a > b ? a : b; }
+
+/* Distances must round the same in the vector sweep and in the sequential tail, so
+ * both make the same tree: no fused multiply-adds. */
+#pragma OPENCL FP_CONTRACT OFF
+
+#ifndef RADIUS
+#define RADIUS 8
+#endif
+
+kernel void ploc_init(global const Box *prim_boxes, global const uint *order, uint n,
+                      global uint2 *raw, global uint *cl_node, global Box *cl_box,
+                      global uint *state)
+{
+    uint i = get_global_id(0);
+    if (i >= n) return;
+    raw[n - 1 + i] = (uint2)(RAW_LEAF | i, 1u);
+    cl_node[i] = n - 1 + i;
+    cl_box[i] = prim_boxes[order[i]];
+    if (i == 0) {
+        state[0] = n;           /* live clusters */
+        state[1] = n - 1;       /* raw inner nodes allocated so far count down from here */
+    }
+}
+
+/* Nearest neighbour of every live cluster, one work-item per NN_CHUNK consecutive
+ * clusters: a sequential sweep over a private SoA copy of the window computes each
+ * pair's distance once, 8 forward neighbours per float8, and offers it to both ends
+ * (1.5x faster here than one work-item per cluster). A candidate is one ulong,
+ * (area bits << 32) | tie, so the best is a branch-free integer min: areas are >= 0,
+ * whose float bits sort as integers. tie = 4t + 2 * (min(i, j) odd) + (j > i) for
+ * j = i -+ t: equal areas (identical or flat clusters) go to the closer position, then
+ * to the pair starting at an even position, a symmetric rule that pairs (0,1), (2,3),
+ * ... among equal clusters, so duplicates merge as a balanced tree; then to i - t.
+ * force (the host saw a batch merge nothing) pairs clusters 0 and 1, so every
+ * iteration after it makes progress. */
+#define NN_CHUNK 64
+#define RB (((RADIUS) + 7) / 8 * 8)               /* radius rounded up to float8 blocks */
+#define WIN (NN_CHUNK + 2 * RB)
+
+kernel void ploc_nearest(global const Box *cl_box, global const uint *state, uint force,
+                         global uint *nn)
+{
+    int c = (int)get_global_id(0);
+    int m = (int)state[0];
+    int c0 = c * NN_CHUNK;
+    if (c0 >= m) return;
+    int c1 = min(m, c0 + NN_CHUNK);
+    int w0 = max(0, c0 - RADIUS), w1 = min(m, c1 + RADIUS);
+    /* the window's boxes as SoA (private), so 8 neighbours are one float8 load */
+    float lx[WIN], ly[WIN], lz[WIN], hx[WIN], hy[WIN], hz[WIN];
+    for (int k = 0; k < w1 - w0; ++k) {
+        Box b = cl_box[w0 + k];
+        lx[k] = b.lo.x; ly[k] = b.lo.y; lz[k] = b.lo.z;
+        hx[k] = b.hi.x; hy[k] = b.hi.y; hz[k] = b.hi.z;
+    }
+    /* best[RB + i - c0]: cluster i's best candidate so far (slots outside the chunk
+     * absorb the vector stores of neighbours beyond it) */
+    ulong best[WIN];
+    for (int k = 0; k < WIN; ++k) best[k] = ~0ul;
+    const int8 lane = (int8)(1, 2, 3, 4, 5, 6, 7, 8);
+    /* every pair (a, a + t), t = 1..RADIUS, with at least one end in [c0, c1) */
+    for (int a = w0; a < c1; ++a) {
+        int la = a - w0;
+        float8 ax = (float8)(lx[la]), ay = (float8)(ly[la]), az = (float8)(lz[la]);
+        float8 bx = (float8)(hx[la]), by = (float8)(hy[la]), bz = (float8)(hz[la]);
+        ulong odd = (ulong)(a & 1) << 1;                /* min(a, j) = a */
+        ulong fwd = ~0ul;
+        for (int blk = 0; blk < RB; blk += 8) {
+            int o = la + 1 + blk;
+            float8 ex = vmax8(bx, vload8(0, hx + o)) - vmin8(ax, vload8(0, lx + o));
+            float8 ey = vmax8(by, vload8(0, hy + o)) - vmin8(ay, vload8(0, ly + o));
+            float8 ez = vmax8(bz, vload8(0, hz + o)) - vmin8(az, vload8(0, lz + o));
+            float8 d = ex * ey + ey * ez + ez * ex;      /* half the area: same order */
+            int8 t = lane + blk;
+            long8 ok = convert_long8((t <= RADIUS) & ((a + t) < w1));
+            ulong8 key = (convert_ulong8(as_uint8(d)) << 32) | convert_ulong8(t << 2) | odd;
+            key = select((ulong8)(~0ul), key, ok);
+            ulong4 m4 = min(key.lo, key.hi);
+            ulong2 m2 = min(m4.lo, m4.hi);
+            fwd = min(fwd, min(m2.x, m2.y) | 1ul);       /* j = a + t above a */
+            int slot = RB + a - c0 + 1 + blk;           /* a below j = a + t */
+            vstore8(min(vload8(0, best + slot), key), 0, best + slot);
+        }
+        if (a >= c0) best[RB + a - c0] = min(best[RB + a - c0], fwd);
+    }
+    for (int i = c0; i < c1; ++i) {
+        ulong k = best[RB + i - c0];
+        int t = (int)((k >> 2) & 0x3FFFFFFFul);
+        int best_j = (k == ~0ul) ? -1 : ((k & 1ul) ? i + t : i - t);
+        if (force && i < 2 && m >= 2) best_j = 1 - i;
+        nn[i] = best_j < 0 ? INVALID_INDEX : (uint)best_j;
+    }
+}
+
+/* flags[i]: cluster i survives (not merged into a lower position);
+ * flags[cap + i]: cluster i makes a merged node (mutual pair, lower position). */
+kernel void ploc_flags(global const uint *nn, global const uint *state, uint cap,
+                       global uint *flags)
+{
+    uint i = get_global_id(0);
+    if (i >= cap) return;
+    uint m = state[0];
+    uint keep = 0, merge = 0;
+    if (i < m) {
+        uint j = nn[i];
+        uint mutual = j != INVALID_INDEX && nn[j] == i;
+        keep = !mutual || i < j;
+        merge = mutual && i < j;
+    }
+    flags[i] = keep;
+    flags[cap + i] = merge;
+}
+
+/* Writes the surviving clusters in order, makes the merged nodes, updates the state. */
+kernel void ploc_compact(global const uint *nn, global const uint *state, uint cap,
+                         global const uint *offsets, global const uint *total,
+                         global const uint *cl_node, global const Box *cl_box,
+                         global uint2 *raw, global uint *out_node, global Box *out_box,
+                         global uint *state_out)
+{
+    uint i = get_global_id(0);
+    uint m = state[0];
+    uint kept = offsets[cap];                    /* survivors: sum of the keep flags */
+    if (i == 0) {
+        state_out[0] = kept;
+        state_out[1] = state[1] - (total[0] - kept);
+    }
+    if (i >= m) return;
+    uint j = nn[i];
+    uint mutual = j != INVALID_INDEX && nn[j] == i;
+    if (mutual && i > j) return;                 /* absorbed by cluster j */
+    uint dst = offsets[i];
+    if (mutual) {
+        uint node = state[1] - 1 - (offsets[cap + i] - kept);
+        raw[node] = (uint2)(cl_node[i], cl_node[j]);
+        out_node[dst] = node;
+        out_box[dst] = box_union(cl_box[i], cl_box[j]);
+    } else {
+        out_node[dst] = cl_node[i];
+        out_box[dst] = cl_box[i];
+    }
+}
+
+/* The last iterations, once few clusters are left (host: TAIL), run in one work-item:
+ * the same nearest-neighbour rule, merges and in-order compaction, sequentially and in
+ * place (the write position never passes the read position), so they cost one launch
+ * instead of several launches each. An iteration without a merge pairs clusters 0, 1. */
+inline ulong ploc_pair_key(global const Box *cl_box, int a, int j)   /* a < j */
+{
+    Box b = cl_box[a], o = cl_box[j];
+    float ex = fmax(b.hi.x, o.hi.x) - fmin(b.lo.x, o.lo.x);
+    float ey = fmax(b.hi.y, o.hi.y) - fmin(b.lo.y, o.lo.y);
+    float ez = fmax(b.hi.z, o.hi.z) - fmin(b.lo.z, o.lo.z);
+    float d = ex * ey + ey * ez + ez * ex;
+    return ((ulong)as_uint(d) << 32) | (ulong)((j - a) << 2) | ((ulong)(a & 1) << 1);
+}
+
+kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint *state,
+                        global uint *nn, global uint2 *raw)
+{
+    if (get_global_id(0) != 0) return;
+    int m = (int)state[0];
+    uint next = state[1];
+    while (m > 1) {
+        for (int i = 0; i < m; ++i) {
+            ulong best = ~0ul;
+            for (int t = 1; t <= RADIUS; ++t) {
+                if (i - t >= 0) best = min(best, ploc_pair_key(cl_box, i - t, i));
+                if (i + t < m) best = min(best, ploc_pair_key(cl_box, i, i + t) | 1ul);
+            }
+            int t = (int)((best >> 2) & 0x3FFFFFFFul);
+            nn[i] = (uint)((best & 1ul) ? i + t : i - t);
+        }
+        uint merges = 0;
+        for (int i = 0; i < m; ++i) {
+            uint j = nn[i];
+            if (nn[j] == (uint)i) merges += (uint)i < j;
+        }
+        if (merges == 0) { nn[0] = 1; nn[1] = 0; }      /* force progress */
+        int w = 0;
+        uint rank = 0;
+        for (int i = 0; i < m; ++i) {
+            uint j = nn[i];
+            uint mutual = nn[j] == (uint)i;
+            if (mutual && (uint)i > j) continue;
+            if (mutual) {
+                uint node = next - 1 - rank++;
+                raw[node] = (uint2)(cl_node[i], cl_node[j]);
+                cl_box[w] = box_union(cl_box[i], cl_box[j]);
+                cl_node[w] = node;
+            } else {
+                cl_box[w] = cl_box[i];
+                cl_node[w] = cl_node[i];
+            }
+            ++w;
+        }
+        next -= rank;
+        m = w;
+    }
+    state[0] = (uint)m;
+    state[1] = next;
+}

@@ -1,0 +1,106 @@
+/* Full sweep SAH split choice (the quality reference), run per level over the three
+ * centroid-sorted lists that kernels/presorted.cl keeps partitioned per node.
+ * sweep_axis: one work-item per (frontier node, axis) sweeps its segment twice: right
+ * to left storing the suffix box areas, then left to right evaluating every one of the
+ * N-1 split positions with the prefix box. sweep_choose: per node, the cheapest axis
+ * and the leaf decision. Costs are unnormalised: C_t*A + C_i*(A_L*N_L + A_R*N_R). */
+#include "bvh.h"
+
+/* PoCL 3.0 here compiles fmin/fmax/clamp on vectors to out-of-line calls (seen in the
+ * kernel cache's objdump), which made these loops several times slower: plain
+ * compares inline to minps/maxps. No NaN reaches them (the mesh check rejects NaN). */
+inline float4 vmin(float4 a, float4 b) { return a < b ? a : b; }
+inline float4 vmax(float4 a, float4 b) { return a > b ? a : b; }
+inline Box bunion(Box a, Box b)
+{
+    Box r;
+    r.lo = vmin(a.lo, b.lo);
+    r.hi = vmax(a.hi, b.hi);
+    return r;
+}
+inline float box_sa(float4 lo, float4 hi)
+{
+    float4 d = vmax(hi - lo, (float4)(0.0f));
+    return 2.0f * (d.x * d.y + d.y * d.z + d.z * d.x);
+}
+
+#define SPLIT_LEAF 3u
+
+/* Cheaper, or as cheap and more balanced: equal costs (identical boxes) split at the
+ * median instead of peeling one primitive off, which keeps depth logarithmic. */
+inline int better(float cost, uint imbalance, float best, uint best_imbalance)
+{
+    return cost < best || (cost == best && imbalance < best_imbalance);
+}
+
+kernel void sweep_axis(uint nf, global const uint *f_begin, global const uint *f_end,
+                       global const uint *order, uint n, global const Box *boxes,
+                       uint leaf_size, global float *suffix_area, global float *best_cost,
+                       global uint *best_pos, global float *node_area)
+{
+    uint g = get_global_id(0);
+    if (g >= 3 * nf) return;
+    uint i = g / 3, a = g - 3 * i;
+    uint b = f_begin[i], e = f_end[i];
+    float best = INFINITY;
+    uint pos = b + (e - b) / 2;
+    if (e - b > leaf_size && e - b >= 2) {
+        global const uint *list = order + a * n;
+        global float *suf = suffix_area + a * n;
+        Box acc = box_empty();
+        for (uint p = e - 1; p > b; --p) {
+            acc = bunion(acc, boxes[list[p]]);
+            suf[p] = box_sa(acc.lo, acc.hi);
+        }
+        acc = bunion(acc, boxes[list[b]]);
+        if (a == 0) node_area[i] = box_sa(acc.lo, acc.hi);
+        Box left = box_empty();
+        uint best_imb = 0xFFFFFFFFu;
+        for (uint p = b + 1; p < e; ++p) {
+            left = bunion(left, boxes[list[p - 1]]);
+            float c = box_sa(left.lo, left.hi) * (float)(p - b) + suf[p] * (float)(e - p);
+            uint imb = 2 * p > b + e ? 2 * p - (b + e) : (b + e) - 2 * p;
+            if (better(c, imb, best, best_imb)) { best = c; best_imb = imb; pos = p; }
+        }
+    }
+    best_cost[g] = best;
+    best_pos[g] = pos;
+}
+
+kernel void sweep_choose(uint nf, global const uint *f_begin, global const uint *f_end,
+                         global const uint *order, uint n, global const float4 *centroids,
+                         global const float *best_cost, global const uint *best_pos,
+                         global const float *node_area, uint leaf_size, uint max_leaf_size,
+                         float trav_cost, float isect_cost, uint force_median,
+                         global uint *split_axis, global uint *split_pos)
+{
+    uint i = get_global_id(0);
+    if (i >= nf) return;
+    uint b = f_begin[i], e = f_end[i];
+    uint cnt = e - b;
+    if (cnt <= leaf_size) { split_axis[i] = SPLIT_LEAF; return; }
+    /* Centroid extents from the first and last entries of each sorted list. */
+    uint longest = 0;
+    float ext_max = -1.0f;
+    for (uint a = 0; a < 3; ++a) {
+        float ext = axis_of(centroids[order[a * n + e - 1]], a) - axis_of(centroids[order[a * n + b]], a);
+        if (ext > ext_max) { ext_max = ext; longest = a; }
+    }
+    if (!(ext_max > 0.0f) || force_median) {
+        /* All centroids coincide (or the depth guard fired): object median, as binned
+         * SAH does (no centroid split exists there). */
+        if (cnt <= max_leaf_size) { split_axis[i] = SPLIT_LEAF; return; }
+        split_axis[i] = longest;
+        split_pos[i] = b + cnt / 2;
+        return;
+    }
+    uint axis = 0;
+    for (uint a = 1; a < 3; ++a)
+        if (best_cost[3 * i + a] < best_cost[3 * i + axis]) axis = a;
+    float area = node_area[i];
+    float split = trav_cost * area + isect_cost * best_cost[3 * i + axis];
+    float leaf = isect_cost * (float)cnt * area;
+    if (split >= leaf && cnt <= max_leaf_size) { split_axis[i] = SPLIT_LEAF; return; }
+    split_axis[i] = axis;
+    split_pos[i] = best_pos[3 * i + axis];
+}

@@ -1,0 +1,210 @@
+"""LBVH and PLOC: Morton codes against a numpy reference, the stress scenes for both
+builders (identical, flat, far offset, one and two triangles), both Morton widths,
+PLOC determinism and option errors. The shared matrix in test_builders.py covers the
+rest (real meshes, leaf sizes, degenerate faces)."""
+import numpy as np
+import pytest
+
+import bvhcl
+from bvhcl import geometry, scenes
+from bvhcl.device import Timer
+
+from helpers import check_build, check_contract
+
+METHODS = ["lbvh", "ploc"]
+
+
+def _spread(q, step, bits):
+    out = np.zeros_like(q)
+    for b in range(bits):
+        out |= ((q >> np.uint64(b)) & np.uint64(1)) << np.uint64(step * b)
+    return out
+
+
+def morton_reference(centroids, bits):
+    """numpy Morton codes with the same live-axis rule as bvhcl.geometry."""
+    lo, hi = centroids.min(0), centroids.max(0)
+    rows, k, max_q = geometry.morton_axes(lo, hi, bits)
+    d = (centroids - lo).astype(np.float32)
+    q = [np.minimum(np.floor((d * rows[j, :3]).sum(1, dtype=np.float32)).clip(0).astype(np.uint64),
+                    np.uint64(max_q[j])) for j in range(k)]
+    if k == 3:
+        per = bits // 3
+        return (_spread(q[0], 3, per) << np.uint64(2)) | (_spread(q[1], 3, per) << np.uint64(1)) \
+            | _spread(q[2], 3, per)
+    if k == 2:
+        return (_spread(q[0], 2, 32) << np.uint64(1)) | _spread(q[1], 2, 32)
+    return q[0] if k == 1 else np.zeros(len(centroids), np.uint64)
+
+
+@pytest.mark.parametrize("bits", [30, 63])
+@pytest.mark.parametrize("flat_axes", [0, 1, 2, 3])
+def test_morton_codes_match_reference(device, bits, flat_axes):
+    rng = np.random.default_rng(bits + flat_axes)
+    tri = rng.uniform(-3, 5, (3000, 3, 3))
+    tri[:, :, :flat_axes] = 0.25                     # zero extent on the first axes
+    mesh = bvhcl.Mesh.from_triangles(tri)
+    geom = geometry.upload(device, mesh, Timer())
+    codes, ids = geometry.morton_codes(device, geom, bits, Timer())
+    got = device.read(codes, np.uint64 if bits > 32 else np.uint32, mesh.n_faces)
+    cent = device.read(geom.centroids, np.float32, 4 * mesh.n_faces).reshape(-1, 4)[:, :3]
+    want = morton_reference(cent, bits)
+    # float rounding may move a centroid on a cell boundary by one cell: allow a few
+    assert (got.astype(np.uint64) == want).mean() > 0.995
+    assert (device.read(ids, np.uint32, mesh.n_faces) == np.arange(mesh.n_faces)).all()
+    if flat_axes < 3:
+        assert got.max() >= np.uint64(1) << np.uint64(bits - 3), "bits were not spent"
+    else:
+        assert (got == 0).all()
+
+
+def test_morton_axes_give_flat_bits_to_the_others():
+    rows, k, max_q = geometry.morton_axes([0, 0, 0], [2, 1, 0], 30)
+    assert k == 2 and max_q[:2] == [2**15 - 1, 2**15 - 1]
+    rows, k, max_q = geometry.morton_axes([0, 0, 0], [2, 1, 0], 63)
+    assert k == 2 and sorted(max_q[:2]) == [2**31 - 1, 2**32 - 1]
+    rows, k, max_q = geometry.morton_axes([0, 5, 0], [0, 6, 0], 30)
+    assert k == 1 and max_q[0] == 2**30 - 1 and rows[0, 1] > 0
+    rows, k, _ = geometry.morton_axes([1, 1, 1], [1, 1, 1], 63)
+    assert k == 0 and not rows.any()
+
+
+STRESS = {
+    "identical_100k": lambda: scenes.identical(100_000),
+    "flat": lambda: scenes.grid(70, 70),
+    "offset_1e6": lambda: scenes.offset(scenes.icosphere(3), 1e6),
+    "one": lambda: bvhcl.Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]]),
+    "two": lambda: bvhcl.Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]], [[0, 1, 2], [1, 3, 2]]),
+}
+
+
+@pytest.mark.parametrize("scene", list(STRESS))
+@pytest.mark.parametrize("method", METHODS)
+def test_stress(method, scene):
+    mesh = STRESS[scene]()
+    bvh = bvhcl.build(mesh, method=method)
+    n = mesh.n_faces
+    # duplicates split in half (index tie-break / balanced tie rule): depth ~ log2(n)
+    assert bvh.depth <= 2 * int(np.ceil(np.log2(max(n, 2)))) + 32
+    if scene == "identical_100k":
+        bvh.validate()
+        check_contract(bvh, mesh)
+        assert bvh.depth <= int(np.ceil(np.log2(n))) + 1
+        o = np.array([[0.2, 0.2, -1.0], [5.0, 5.0, -1.0]], np.float32)
+        hits = bvh.intersect(o, np.array([0, 0, 1.0]))
+        assert hits.prim[0] >= 0 and hits.prim[1] == -1
+        return
+    check_build(bvh, mesh, n_random=1500, camera=24, inward=scene.startswith("offset"))
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("bits", [30, 63])
+def test_morton_bits(method, bits):
+    mesh = scenes.random_soup(4000, seed=11)
+    bvh = bvhcl.build(mesh, method=method, morton_bits=bits)
+    check_build(bvh, mesh, n_random=1500, camera=24)
+    assert bvh.options["morton_bits"] == bits
+
+
+def test_63_bits_separate_what_30_bits_merge():
+    """A dense cluster far from a lone triangle: 10 bits per axis put the cluster in one
+    cell (identical codes), 21 bits tell it apart; both trees are valid."""
+    rng = np.random.default_rng(2)
+    tri = rng.uniform(0, 1e-4, (2000, 3, 3))
+    tri = np.concatenate([tri, np.full((1, 3, 3), 1.0) + np.eye(3) * 1e-3])
+    mesh = bvhcl.Mesh.from_triangles(tri)
+    s30 = bvhcl.build(mesh, method="lbvh", morton_bits=30)
+    s63 = bvhcl.build(mesh, method="lbvh", morton_bits=63)
+    for bvh in (s30, s63):
+        check_build(bvh, mesh, n_random=1000, camera=16)
+    assert s63.stats()["sah"] < s30.stats()["sah"]
+
+
+def test_ploc_is_deterministic_and_radius_matters():
+    mesh = scenes.random_soup(6000, seed=4)
+    a = bvhcl.build(mesh, method="ploc", radius=8)
+    b = bvhcl.build(mesh, method="ploc", radius=8)
+    assert a.nodes.tobytes() == b.nodes.tobytes() and (a.prim_ids == b.prim_ids).all()
+    c = bvhcl.build(mesh, method="ploc", radius=1)
+    check_build(c, mesh, n_random=1000, camera=16)
+    assert c.nodes.tobytes() != a.nodes.tobytes()
+
+
+def test_ploc_quality_not_below_lbvh():
+    """Clustering by merged area should not be worse than the Morton radix tree."""
+    for mesh in (scenes.icosphere(4), scenes.random_soup(5000, seed=9)):
+        ploc = bvhcl.build(mesh, method="ploc").stats()["sah"]
+        lbvh = bvhcl.build(mesh, method="lbvh").stats()["sah"]
+        assert ploc <= lbvh * 1.02
+
+
+@pytest.mark.parametrize("method,opts", [
+    ("lbvh", {"morton_bits": 32}), ("lbvh", {"morton_bits": "30"}), ("lbvh", {"morton_bits": True}),
+    ("ploc", {"radius": 0}), ("ploc", {"radius": 65}), ("ploc", {"radius": 2.5}),
+    ("ploc", {"radius": True}), ("ploc", {"morton_bits": 16}), ("lbvh", {"radius": 8}),
+])
+def test_bad_options(method, opts):
+    with pytest.raises(ValueError, match="|".join(opts)):
+        bvhcl.build(scenes.icosphere(1), method=method, **opts)
+
+
+def test_ploc_tree_does_not_depend_on_sync_interval_or_tail(monkeypatch):
+    """The host reads the live count every SYNC_EVERY iterations, and the last TAIL
+    clusters are merged by one sequential launch: queued iterations after the last merge
+    must be no-ops and the sequential tail must follow the parallel rule exactly, so
+    every setting gives the same tree."""
+    from bvhcl.builders import ploc
+    mesh = scenes.random_soup(20_000, seed=8)
+    want = bvhcl.build(mesh, method="ploc")
+    check_build(want, mesh, n_random=1000, camera=16)
+    for sync, tail in ((1, 4096), (7, 2048), (3, 1), (2, 1_000_000)):
+        monkeypatch.setattr(ploc, "SYNC_EVERY", sync)
+        monkeypatch.setattr(ploc, "TAIL", tail)
+        got = bvhcl.build(mesh, method="ploc")
+        assert got.nodes.tobytes() == want.nodes.tobytes(), (sync, tail)
+
+
+def _reference_ploc_sah(lo, hi, radius):
+    """numpy PLOC over clusters in the given order (leaf cost 1, one triangle a leaf):
+    nearest neighbour by merged area within radius, mutual pairs merge, in-order
+    compaction. Returns the normalised SAH."""
+    def area(l, h):
+        d = h - l
+        return 2 * (d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0])
+    total = area(lo, hi).sum()
+    L, H = lo.copy(), hi.copy()
+    while len(L) > 1:
+        n = len(L)
+        idx = np.arange(n)
+        best, bj = np.full(n, np.inf), np.full(n, -1)
+        for t in range(1, radius + 1):
+            for s in (-1, 1):
+                j = idx + s * t
+                ok = (j >= 0) & (j < n)
+                jj = np.clip(j, 0, n - 1)
+                d = np.where(ok, area(np.minimum(L, L[jj]), np.maximum(H, H[jj])), np.inf)
+                better = d < best
+                best[better], bj[better] = d[better], jj[better]
+        mutual = bj[bj] == idx
+        merge, absorbed = mutual & (idx < bj), mutual & (idx > bj)
+        L = np.where(merge[:, None], np.minimum(L, L[bj]), L)
+        H = np.where(merge[:, None], np.maximum(H, H[bj]), H)
+        total += area(L[merge], H[merge]).sum()
+        L, H = L[~absorbed], H[~absorbed]
+    return total / area(L, H)[0]
+
+
+@pytest.mark.parametrize("radius", [3, 8, 12])
+def test_ploc_matches_numpy_reference(device, radius):
+    """The device clustering (parallel iterations, then the sequential tail) makes the
+    tree a plain numpy PLOC makes from the same Morton order (compared by SAH)."""
+    from bvhcl.builders.lbvh import sorted_morton
+    mesh = scenes.random_soup(5000, seed=radius)
+    geom = geometry.upload(device, mesh, Timer())
+    _, order = sorted_morton(geom, 30, Timer())
+    order = device.read(order, np.uint32, geom.n)
+    boxes = device.read(geom.boxes, geometry.BOX_DTYPE, geom.n)
+    want = _reference_ploc_sah(boxes["lo"][order, :3].astype(np.float64),
+                               boxes["hi"][order, :3].astype(np.float64), radius)
+    got = bvhcl.build(mesh, method="ploc", radius=radius, leaf_size=1, max_leaf_size=1)
+    assert got.stats()["sah"] == pytest.approx(want, rel=1e-6)

@@ -1,0 +1,220 @@
+"""SAH builders (sweep_sah, binned_sah): stress scenes, quality ordering, options and the
+leaf policy. The foundation matrix (tests/test_builders.py) covers the common checks."""
+import numpy as np
+import pytest
+
+import bvhcl
+from bvhcl import scenes
+from bvhcl.builders import binned_sah
+
+from helpers import check_build, real_mesh_path
+
+SAH = ["sweep_sah", "binned_sah"]
+
+
+def slivers(n=4000, aspect=1e6, seed=7):
+    """Long thin triangles: length ~1, width 1/aspect, random directions and places."""
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(0, 4, (n, 3))
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    w = np.cross(d, rng.normal(size=(n, 3)))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    tri = np.stack([a, a + d, a + 0.5 * d + w / aspect], axis=1)
+    return bvhcl.Mesh.from_triangles(tri)
+
+
+STRESS = {
+    "identical_100k": lambda: scenes.identical(100_000),
+    "flat": lambda: scenes.grid(60, 60),
+    "slivers": slivers,
+    "offset_1e6": lambda: scenes.offset(scenes.icosphere(4), 1e6),
+}
+
+
+@pytest.mark.parametrize("scene", list(STRESS))
+@pytest.mark.parametrize("method", SAH)
+def test_stress_scenes(method, scene):
+    mesh = STRESS[scene]()
+    bvh = bvhcl.build(mesh, method=method)
+    if scene.startswith("identical"):
+        # every hit ray tests all coinciding triangles (in Embree too): few rays, and from
+        # outside, so t is not so small that the two watertight tests round apart
+        check_build(bvh, mesh, n_random=60, camera=6, brute=False, inward=True)
+    else:
+        check_build(bvh, mesh, n_random=1500, camera=24, brute=False,
+                    inward=scene.startswith("offset"))
+    st = bvh.stats()
+    assert st["leaf_size_max"] <= bvh.policy.max_leaf_size
+    # depth stays near log2(n / leaf): identical centroids get median splits
+    assert bvh.depth <= 2 * np.log2(mesh.n_faces) + 8
+
+
+def test_identical_triangles_are_balanced():
+    mesh = scenes.identical(100_000)
+    for method in SAH:
+        bvh = bvhcl.build(mesh, method=method)
+        assert bvh.depth <= int(np.ceil(np.log2(100_000 / 4))) + 1, method
+
+
+QUALITY = {
+    "icosphere4": lambda: scenes.icosphere(4),
+    "soup": lambda: scenes.random_soup(6000, seed=11),
+    "default_scene": scenes.default_scene,
+    "slivers": lambda: slivers(3000),
+}
+
+
+@pytest.mark.parametrize("scene", list(QUALITY))
+def test_sweep_not_worse_than_binned(scene):
+    mesh = QUALITY[scene]()
+    sweep = bvhcl.build(mesh, method="sweep_sah").stats()["sah"]
+    binned = bvhcl.build(mesh, method="binned_sah").stats()["sah"]
+    midpoint = bvhcl.build(mesh, method="midpoint").stats()["sah"]
+    # greedy top-down SAH: the exact sweep is not guaranteed best, but close to it
+    assert sweep <= binned * 1.01, (sweep, binned)
+    assert sweep < midpoint, (sweep, midpoint)
+
+
+def test_real_mesh_quality():
+    path = real_mesh_path("stanford_bunny")
+    if path is None:
+        pytest.skip("stanford_bunny not in the shared meshes")
+    mesh = bvhcl.Mesh.load(path)
+    sweep = bvhcl.build(mesh, method="sweep_sah").stats()["sah"]
+    binned = bvhcl.build(mesh, method="binned_sah").stats()["sah"]
+    assert sweep <= binned * 1.01 and binned <= sweep * 1.02, (sweep, binned)
+
+
+@pytest.mark.parametrize("bad", [0, 1, binned_sah.MAX_BINS + 1, 2.5, "32", True, None])
+def test_bins_validated(bad):
+    with pytest.raises(ValueError, match="bins"):
+        bvhcl.build(scenes.icosphere(1), method="binned_sah", bins=bad)
+
+
+def test_sweep_has_no_bins_option():
+    with pytest.raises(ValueError, match="unknown option"):
+        bvhcl.build(scenes.icosphere(1), method="sweep_sah", bins=8)
+
+
+@pytest.mark.parametrize("bins", [2, 8, binned_sah.MAX_BINS])
+def test_bins_range_builds(bins):
+    mesh = scenes.random_soup(3000, seed=2)
+    bvh = bvhcl.build(mesh, method="binned_sah", bins=bins)
+    check_build(bvh, mesh, n_random=1000, camera=16)
+    assert bvh.options["bins"] == bins
+
+
+@pytest.mark.parametrize("method", SAH)
+def test_cost_options_change_the_tree(method):
+    mesh = scenes.random_soup(5000, seed=4)
+    base = bvhcl.build(mesh, method=method)
+    trav = bvhcl.build(mesh, method=method, traversal_cost=8.0)
+    isect = bvhcl.build(mesh, method=method, intersection_cost=8.0)
+    sb, st, si = base.stats(), trav.stats(), isect.stats()
+    # expensive traversal: fewer, larger leaves; expensive intersection: the opposite
+    assert st["leaves"] < sb["leaves"] and st["leaf_size_mean"] > sb["leaf_size_mean"]
+    assert si["leaf_size_mean"] <= sb["leaf_size_mean"]
+    assert st["traversal_cost"] == 8.0 and si["intersection_cost"] == 8.0
+    for bvh in (trav, isect):
+        check_build(bvh, mesh, n_random=800, camera=12)
+
+
+@pytest.mark.parametrize("method", SAH)
+@pytest.mark.parametrize("leaf_size,max_leaf", [(1, 1), (2, 3), (4, 16)])
+def test_leaf_policy(method, leaf_size, max_leaf):
+    for mesh in (scenes.random_soup(4000, seed=9), scenes.identical(700)):
+        # traversal expensive: SAH wants big leaves, max_leaf_size must cap them
+        bvh = bvhcl.build(mesh, method=method, leaf_size=leaf_size, max_leaf_size=max_leaf,
+                          traversal_cost=50.0)
+        bvh.validate()
+        st = bvh.stats()
+        assert st["leaf_size_max"] <= max_leaf, st["leaf_size_hist"]
+        # nodes of <= leaf_size primitives are never split
+        assert min(st["leaf_size_hist"]) >= 1
+
+
+@pytest.mark.parametrize("method", SAH)
+def test_deterministic_large(method):
+    mesh = scenes.random_soup(30_000, seed=8)   # exercises binned SAH's large-node phase
+    a = bvhcl.build(mesh, method=method)
+    b = bvhcl.build(mesh, method=method)
+    assert a.nodes.tobytes() == b.nodes.tobytes() and (a.prim_ids == b.prim_ids).all()
+
+
+def test_binned_large_phase_matches_small_phase_quality():
+    # the same mesh built with and without the level-by-level phase: both valid, and
+    # the per-level (large-node) code chooses splits as well as the sequential one
+    mesh = scenes.random_soup(20_000, seed=12)
+    old = binned_sah.SMALL_MIN, binned_sah.SMALL_MAX
+    try:
+        binned_sah.SMALL_MIN = binned_sah.SMALL_MAX = 20_000
+        seq = bvhcl.build(mesh, method="binned_sah")
+        binned_sah.SMALL_MIN = binned_sah.SMALL_MAX = 256
+        lvl = bvhcl.build(mesh, method="binned_sah")
+    finally:
+        binned_sah.SMALL_MIN, binned_sah.SMALL_MAX = old
+    for bvh in (seq, lvl):
+        check_build(bvh, mesh, n_random=1000, camera=16)
+    a, b = seq.stats()["sah"], lvl.stats()["sah"]
+    assert abs(a - b) <= 0.01 * a, (a, b)
+
+
+def test_timings_report_stages():
+    bvh = bvhcl.build(scenes.random_soup(20_000, seed=1), method="binned_sah")
+    for stage in ("bounds", "bin", "partition", "small", "finalize"):
+        assert stage in bvh.timings and bvh.timings[stage] >= 0
+
+
+def test_small_list_grows(monkeypatch):
+    # the small-node list starts at a size estimate and grows by copying when a level
+    # produces more small nodes; start it at one entry to exercise every growth step
+    class Tiny(binned_sah._SmallList):
+        def __init__(self, dev, cap):
+            super().__init__(dev, 1)
+    monkeypatch.setattr(binned_sah, "_SmallList", Tiny)
+    mesh = scenes.random_soup(20_000, seed=13)
+    bvh = bvhcl.build(mesh, method="binned_sah")
+    monkeypatch.undo()
+    ref = bvhcl.build(mesh, method="binned_sah")
+    assert bvh.nodes.tobytes() == ref.nodes.tobytes()
+    check_build(bvh, mesh, n_random=500, camera=8)
+
+
+OCLGRIND_SCRIPT = r'''
+# The builders alone (finalize's known raw_bottom_up race report would flood the log),
+# then the raw tree's primitive order checked on the host.
+import numpy as np, bvhcl
+from bvhcl import scenes
+from bvhcl.builders import LeafPolicy, binned_sah as B, get_builder
+from bvhcl.cost import CostModel
+from bvhcl.device import Timer
+from bvhcl.geometry import upload
+B.SMALL_MIN = B.SMALL_MAX = 64          # force the level-by-level phase on tiny scenes
+B.TASK_SIZE = 128                       # and several tasks per node
+dev = bvhcl.get_device("oclgrind")
+for mesh in [scenes.random_soup(500, seed=1), scenes.identical(300)]:
+    geom = upload(dev, mesh, Timer())
+    for method, opts in [("binned_sah", {"bins": 2}), ("binned_sah", {}), ("sweep_sah", {})]:
+        tree = get_builder(method).build(geom, LeafPolicy(), CostModel(), Timer(), **opts)
+        order = dev.read(tree.prim_order, np.uint32, mesh.n_faces)
+        assert sorted(order.tolist()) == list(range(mesh.n_faces)), method
+        assert tree.n_raw <= 2 * mesh.n_faces - 1
+print("ok")
+'''
+
+
+@pytest.mark.oclgrind
+def test_large_phase_clean_under_oclgrind():
+    import os
+    import subprocess
+    import sys
+    from test_oclgrind import oclgrind_device, reports
+    if oclgrind_device() is None:
+        pytest.skip("Oclgrind platform not installed")
+    env = dict(os.environ, OCLGRIND_DATA_RACES="1")
+    env.pop("BVHCL_DEVICE", None)
+    p = subprocess.run([sys.executable, "-c", OCLGRIND_SCRIPT], env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0 and p.stdout.strip().endswith("ok"), p.stderr[-3000:]
+    assert not reports(p.stderr), reports(p.stderr)
