@@ -43,17 +43,23 @@ inline Ray ray_setup(float3 o, float3 d)
 }
 
 /* Robust slab test. NaN only arises as 0 * inf for a zero direction component with the
- * origin on a slab plane; fmax/fmin map it to "inside", which is conservative. */
+ * origin on a slab plane, and is read as "inside" (near -inf, far +inf): conservative.
+ * Written with operators, not fmax/fmin/select: PoCL 3.0 emits those builtins as
+ * out-of-line calls in this loop. `a > b ? a : b` keeps b when a is NaN, and the running
+ * value b is never NaN, so the results are those of the fmax/fmin formulation. */
+#define RAY_MAX(a, b) ((a) > (b) ? (a) : (b))
+#define RAY_MIN(a, b) ((a) < (b) ? (a) : (b))
+
 inline bool box_hit(global const float4 *nodes4, uint node, const Ray *r, float tmin,
                     float tmax, float *tnear)
 {
     float3 lo = nodes4[2 * node].xyz;
     float3 hi = nodes4[2 * node + 1].xyz;
-    float3 tn = fmax((select(lo, hi, r->neg) - r->org) * r->inv, (float3)(-INFINITY));
-    float3 tf = fmin((select(hi, lo, r->neg) - r->org) * r->inv, (float3)(INFINITY));
-    float n = fmax(fmax(tn.x, tn.y), fmax(tn.z, tmin));
-    float f = fmin(fmin(tf.x, tf.y), tf.z) * ROBUST_FAR;
-    f = fmin(f, tmax);
+    float3 tn = ((r->neg ? hi : lo) - r->org) * r->inv;
+    float3 tf = ((r->neg ? lo : hi) - r->org) * r->inv;
+    float n = RAY_MAX(tn.z, RAY_MAX(tn.y, RAY_MAX(tn.x, tmin)));
+    float f = RAY_MIN(tf.z, RAY_MIN(tf.y, RAY_MIN(tf.x, INFINITY))) * ROBUST_FAR;
+    f = RAY_MIN(f, tmax);
     *tnear = n;
     return n <= f;
 }
@@ -85,7 +91,8 @@ inline bool tri_hit(global const float *tris, uint k, const Ray *r, float tmin, 
 #endif
     if ((U < 0.0f || V < 0.0f || W < 0.0f) && (U > 0.0f || V > 0.0f || W > 0.0f)) return false;
     float det = U + V + W;
-    if (det == 0.0f) return false;               /* degenerate or edge-on */
+    if (!(fabs(det) >= FLT_MIN)) return false;   /* degenerate, edge-on, or det so small
+                                                    (subnormal) that 1/det overflows: NaN t */
     float T = U * (r->sz * Az) + V * (r->sz * Bz) + W * (r->sz * Cz);
     if (det < 0.0f) { det = -det; T = -T; }
     if (T < tmin * det || T >= tmax * det) return false;

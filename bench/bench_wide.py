@@ -1,0 +1,183 @@
+"""Wide BVH benchmark: Mrays/s of the binary, BVH4 and BVH8 (SAH-optimal and greedy
+collapse) traversals against embreex on the same rays in the same run, and the SAH of
+the wide trees. Writes bench/results/wide.md.
+
+    python bench/bench_wide.py            # icosphere(8) and every mesh in ../shared/meshes
+    python bench/bench_wide.py --quick    # three scenes, fewer rays
+    python bench/bench_wide.py --scenes crytek_sponza,icosphere7 --method binned_sah
+
+Rays/s are end to end through the public API (bvh.intersect / .occluded: input checks,
+copies, kernel, read-back; embreex through bvhcl.reference.EmbreeReference), medians
+of --reps runs after a warm-up; "kernel" columns are the device-profiled trace kernel
+alone. Compile time is excluded (warm-up)."""
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import statistics
+import sys
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import bvhcl  # noqa: E402
+from bvhcl import rays, scenes  # noqa: E402
+from bvhcl.reference import EmbreeReference, compare_hits  # noqa: E402
+
+MESH_DIR = pathlib.Path(os.environ.get("BVHCL_MESHES", ROOT.parent / "shared" / "meshes"))
+VARIANTS = [("BVH4 greedy", 4, "greedy"), ("BVH4 sah", 4, "sah"),
+            ("BVH8 greedy", 8, "greedy"), ("BVH8 sah", 8, "sah")]
+
+
+def load_scene(name):
+    if name.startswith("icosphere"):
+        return scenes.icosphere(int(name[len("icosphere"):] or 8))
+    if name == "default_scene":
+        return scenes.default_scene()
+    for p in sorted(MESH_DIR.glob(name + ".*")):
+        if p.suffix in (".ply", ".obj", ".stl"):
+            return bvhcl.Mesh.load(p)
+    raise SystemExit(f"scene {name!r} not found in {MESH_DIR}")
+
+
+def all_meshes():
+    return sorted({p.stem for p in MESH_DIR.glob("*") if p.suffix in (".ply", ".obj", ".stl")})
+
+
+def timed(fn, reps):
+    out = fn()                                   # warm-up (and compile)
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return out, statistics.median(ts)
+
+
+def bench_scene(name, args):
+    mesh = load_scene(name)
+    ref = EmbreeReference(mesh)
+    t0 = time.perf_counter()
+    bvh = bvhcl.build(mesh, method=args.method)
+    build_s = time.perf_counter() - t0
+    wides = {}
+    for label, W, cm in VARIANTS:
+        bvh.collapse(W, cm)                      # warm-up compile
+        t0 = time.perf_counter()
+        wb = bvh.collapse(W, cm)
+        wides[label] = (wb, time.perf_counter() - t0)
+    side = args.camera
+    co, cd = rays.camera_rays(mesh, side, side)
+    ro, rd = rays.random_rays(mesh, args.random, seed=7)
+    primary = bvh.intersect(co, cd)
+    so, sd, smin, smax = rays.shadow_rays(mesh, primary.t, co, cd)
+    kinds = {"camera": (co, cd, 0.0, np.inf, False), "random": (ro, rd, 0.0, np.inf, False),
+             "shadow": (so, sd, smin, smax, True)}
+    rows = []
+    for kind, (o, d, tmin, tmax, any_hit) in kinds.items():
+        n = len(o)
+        if n == 0:
+            continue
+        row = {"scene": name, "tris": mesh.n_faces, "kind": kind, "rays": n}
+        if any_hit:
+            want, te = timed(lambda: ref.occluded(o, d, tmin, tmax), args.reps)
+            got, tb = timed(lambda: bvh.occluded(o, d, tmin, tmax), args.reps)
+            row["binary mismatches"] = int((got != want).sum())
+        else:
+            want, te = timed(lambda: ref.intersect(o, d, tmin, tmax), args.reps)
+            got, tb = timed(lambda: bvh.intersect(o, d, tmin, tmax), args.reps)
+            row["binary mismatches"] = compare_hits(got, want)["mismatches"]
+        row["embree"] = n / te / 1e6
+        row["binary"] = n / tb / 1e6
+        mism = 0
+        for label, (wb, _) in wides.items():
+            if any_hit:
+                got, tw = timed(lambda: wb.occluded(o, d, tmin, tmax), args.reps)
+                mism += int((got != want).sum())
+            else:
+                got, tw = timed(lambda: wb.intersect(o, d, tmin, tmax), args.reps)
+                mism += compare_hits(got, want)["mismatches"]
+            row[label] = n / tw / 1e6
+            row[label + " kernel"] = n / wb.last_kernel_seconds / 1e6
+        row["mismatches"] = mism
+        rows.append(row)
+        print(f"{name:24s} {kind:7s} embree {row['embree']:6.2f}  binary {row['binary']:6.2f}  " +
+              "  ".join(f"{lab} {row[lab]:6.2f}" for lab, _, _ in VARIANTS) +
+              f"  (BVH8 sah kernel {row['BVH8 sah kernel']:.2f}) mismatches {mism} "
+              f"(binary {row['binary mismatches']})", flush=True)
+    tree = {"scene": name, "tris": mesh.n_faces, "build_s": build_s,
+            "binary_sah": bvh.stats()["sah"]}
+    for label, (wb, secs) in wides.items():
+        st = wb.stats()
+        tree[label] = (st["sah"], st["fill_rate"], st["nodes"], st["depth"], secs)
+    return rows, tree
+
+
+def markdown(rows, trees, args):
+    dev = bvhcl.get_device()
+    out = ["# Wide BVH traversal (bench/bench_wide.py)", "",
+           f"Device: {dev.name}. Binary trees: `{args.method}`. Rays/s end to end "
+           f"(public API), medians of {args.reps} after a warm-up; camera {args.camera}², "
+           f"random {args.random}, shadow = any-hit rays from the camera hits. Embreex is "
+           "measured in the same run (one thread). Mismatches: rays where a wide tree "
+           "(all four variants summed) or the binary tree disagrees with Embree beyond a "
+           "tie (compare_hits).", "",
+           "| scene | tris | rays | embree | binary | BVH4 greedy | BVH4 sah | BVH8 greedy | "
+           "BVH8 sah | BVH8 sah kernel | BVH8/binary | BVH8/embree | wide mismatches "
+           "(binary) |",
+           "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        out.append(f"| {r['scene']} | {r['tris']:,} | {r['kind']} | {r['embree']:.2f} | "
+                   f"{r['binary']:.2f} | {r['BVH4 greedy']:.2f} | {r['BVH4 sah']:.2f} | "
+                   f"{r['BVH8 greedy']:.2f} | {r['BVH8 sah']:.2f} | {r['BVH8 sah kernel']:.2f} | "
+                   f"{r['BVH8 sah'] / r['binary']:.2f}x | {r['BVH8 sah'] / r['embree']:.2f}x | "
+                   f"{r['mismatches']} ({r['binary mismatches']}) |")
+    out += ["", "## Trees: SAH (normalised, C_trav = C_isect = 1), fill rate (children per node), "
+            "nodes, depth, collapse seconds (wall)", "",
+            "| scene | binary SAH | " + " | ".join(lab for lab, _, _ in VARIANTS) + " |",
+            "|---|---:|" + "---|" * len(VARIANTS)]
+    for t in trees:
+        cells = [f"{t[lab][0]:.2f} / {t[lab][1]:.2f} / {t[lab][2]:,} / {t[lab][3]} / "
+                 f"{t[lab][4] * 1e3:.0f} ms" for lab, _, _ in VARIANTS]
+        out.append(f"| {t['scene']} | {t['binary_sah']:.2f} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="three scenes, fewer rays")
+    ap.add_argument("--scenes", help="comma-separated scene names (icosphereN, default_scene, "
+                                     "or mesh names in the shared meshes)")
+    ap.add_argument("--method", default=None, help="binary builder (default binned_sah, "
+                                                   "else the first registered)")
+    ap.add_argument("--reps", type=int, default=None)
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "wide.md"))
+    args = ap.parse_args(argv)
+    if args.method is None:
+        args.method = "binned_sah" if "binned_sah" in bvhcl.methods() else bvhcl.methods()[0]
+    args.camera = 256 if args.quick else 512
+    args.random = 65536 if args.quick else 262144
+    args.reps = args.reps or (3 if args.quick else 5)
+    if args.scenes:
+        names = args.scenes.split(",")
+    elif args.quick:
+        names = ["default_scene", "stanford_bunny", "crytek_sponza"]
+    else:
+        names = ["icosphere8"] + all_meshes()
+    rows, trees = [], []
+    for name in names:
+        r, t = bench_scene(name, args)
+        rows += r
+        trees.append(t)
+    md = markdown(rows, trees, args)
+    pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    pathlib.Path(args.out).write_text(md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,489 @@
+"""Wide BVHs (4 or 8 children per node): collapse from the binary tree
+(kernels/collapse.cl), traversal with vector box tests (kernels/traverse_wide.cl),
+checks, metrics and file format.
+
+Collapse methods:
+  "sah"    SAH-optimal collapse (Ylitie, Karras, Laine 2017): dynamic programming over
+           every binary subtree decides which descendants become a wide node's children
+           and which subtrees become leaves (at most policy.max_leaf_size primitives; a
+           binary subtree's primitives are one contiguous range of prim_ids). Binary
+           leaves stay leaves even when larger than that.
+  "greedy" every wide node opens its inner child of largest surface area until it has
+           W children; binary leaves become leaves, inner nodes wide nodes.
+Both keep prim_ids and the leaf-ordered triangles of the binary tree."""
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+
+from .builders import LeafPolicy
+from .cost import CostModel, box_areas
+from .device import Timer, get_device
+from .mesh import Mesh
+from .prims import exclusive_scan
+from .traverse import Hits, check_rays
+
+WIDTHS = (4, 8)
+METHODS = ("sah", "greedy")
+INVALID = 0xFFFFFFFF
+FILE_FORMAT = "bvhcl-wide"
+FILE_VERSION = 1
+STACK_SIZES = (32, 64, 128, 256, 512, 1024)
+LOCAL_SIZE = 64
+
+
+def wide_dtype(width: int) -> np.dtype:
+    """Wide node layout (DESIGN.md): SoA child boxes, then child and count per slot."""
+    _check_width(width)
+    f = [(name, "<f4", (width,)) for name in ("lo_x", "lo_y", "lo_z", "hi_x", "hi_y", "hi_z")]
+    return np.dtype(f + [("child", "<u4", (width,)), ("count", "<u4", (width,))])
+
+
+def _check_width(width):
+    if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or int(width) not in WIDTHS:
+        raise ValueError(f"width: expected 4 or 8, got {width!r}")
+
+
+# --- collapse ----------------------------------------------------------------------
+def collapse(bvh, width: int = 8, method: str = "sah", device=None) -> "WideBVH":
+    """Wide BVH of `width` (4 or 8) children per node from a binary BVH, on the device."""
+    _check_width(width)
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    W = int(width)
+    dt = wide_dtype(W)
+    n = len(bvh.nodes)
+    if n == 0:
+        return WideBVH(bvh.mesh, np.zeros(0, dt), bvh.prim_ids, W, 0, method, bvh.method,
+                       bvh.cost, bvh.policy, device=get_device(device) if device is not None else None)
+    dev, (nb, tb, pb) = bvh._device_buffers(device)
+    defines = {"WIDTH": W}
+    if method == "sah":
+        defines["SAH_DP"] = True
+    ks = dev.kernels("collapse.cl", **defines)
+    compile0 = dev.compile_seconds
+    timer = Timer()
+    st = "collapse"
+    root_area = float(box_areas(bvh.nodes["lo"][:1], bvh.nodes["hi"][:1])[0])
+    inv_root = 1.0 / root_area if root_area > 0 else 1.0
+    parent = dev.empty(4 * n)
+    dev.run(ks["bin_parents"], n, nb, n, parent, timer=timer, stage=st)
+    visits = dev.zeros(4 * n)
+    prim_first, prim_count = dev.empty(4 * n), dev.empty(4 * n)
+    dp = method == "sah"
+    cost_t = dev.empty(4 * n * W if dp else 16)
+    choice = dev.empty(n * W if dp else 16)
+    kint = dev.empty(n if dp else 16)
+    dev.run(ks["bin_bottom_up"], n, nb, n, parent, visits, prim_first, prim_count, cost_t,
+            choice, kint, float(inv_root), float(bvh.cost.traversal_cost),
+            float(bvh.cost.intersection_cost), bvh.policy.max_leaf_size, timer=timer, stage=st)
+
+    # top-down, one level of wide nodes at a time; at most one wide node per binary
+    # inner node (plus the root when it is a binary leaf)
+    cap = n
+    wide = dev.empty(dt.itemsize * cap)
+    fr = [dev.empty(4 * cap), dev.empty(4 * cap)]
+    sel = dev.empty(4 * W * cap)
+    n_inner = dev.empty(4 * cap)
+    slot = dev.empty(4 * cap)
+    import pyopencl as cl
+    cl.enqueue_copy(dev.queue, fr[0], np.zeros(1, np.uint32))
+    base, nf, levels = 0, 1, 0
+    while nf:
+        dev.run(ks["wide_select"], nf, fr[0], nf, nb, choice, kint, sel, n_inner,
+                timer=timer, stage=st)
+        nxt = exclusive_scan(dev, n_inner, nf, out=slot, timer=timer, stage=st)
+        dev.run(ks["wide_emit"], nf, fr[0], nf, base, base + nf, sel, slot, nb, prim_first,
+                prim_count, wide, fr[1], timer=timer, stage=st)
+        base += nf
+        nf = nxt
+        fr.reverse()
+        levels += 1
+    nodes = dev.read(wide, dt, base)
+    timings = timer.seconds()
+    out = WideBVH(bvh.mesh, nodes, bvh.prim_ids, W, levels - 1, method, bvh.method, bvh.cost,
+                  bvh.policy, timings=timings, device=dev, buffers=(wide, tb, pb))
+    out.compile_seconds = dev.compile_seconds - compile0
+    return out
+
+
+# --- the wide tree -----------------------------------------------------------------
+class WideBVH:
+    """Wide BVH: ``nodes`` (wide_dtype(width)) and ``prim_ids`` (the binary tree's)
+    per the data contract in DESIGN.md; same queries as BVH."""
+
+    def __init__(self, mesh: Mesh, nodes, prim_ids, width: int, depth: int, method: str,
+                 source_method: str, cost: CostModel, policy: LeafPolicy, timings=None,
+                 device=None, buffers=None):
+        self.mesh = mesh
+        self.nodes = nodes
+        self.prim_ids = prim_ids
+        self.width = int(width)
+        self.depth = int(depth)
+        self.method = method
+        self.source_method = source_method
+        self.cost = cost
+        self.policy = policy
+        self.timings = dict(timings or {})
+        self.compile_seconds = 0.0
+        self.last_kernel_seconds = 0.0   # device time of the latest query's trace kernel
+        self._device = device
+        self._buffers = buffers      # (nodes, tris, prim_ids) on self._device
+        self._tri8 = None            # tri_blocks() of the leaf-ordered triangles, there too
+        self._tri8_key = None
+
+    def __repr__(self):
+        return (f"<bvhcl.WideBVH{self.width} {self.method} from {self.source_method}: "
+                f"{len(self.prim_ids)} prims, {len(self.nodes)} nodes, depth {self.depth}>")
+
+    def _device_buffers(self, device=None):
+        dev = get_device(device) if device is not None else (self._device or get_device())
+        if self._buffers is None or dev is not self._device:
+            tris = self._leaf_triangles()
+            tris4 = np.zeros((len(tris), 3, 4), np.float32)
+            tris4[..., :3] = tris
+            self._buffers = (dev.to_device(self.nodes), dev.to_device(tris4),
+                             dev.to_device(self.prim_ids))
+            self._device = dev
+            self._tri8 = None
+        return dev, self._buffers
+
+    def _tri8_buffer(self, dev):
+        """tri_blocks() of the leaf-ordered triangles on `dev`, rebuilt when the mesh
+        object changes (refit replaces it) or the device buffers were dropped."""
+        src = self._tri8_key          # the (mesh, buffers) objects it was made from
+        if self._tri8 is None or src is None or src[0] is not self.mesh or src[1] is not self._buffers:
+            self._tri8 = dev.to_device(tri_blocks(self._leaf_triangles()))
+            self._tri8_key = (self.mesh, self._buffers)
+        return self._tri8
+
+    def _invalidate_device(self):
+        """Drops the device copies (nodes, triangles, tri8 blocks): call after changing
+        nodes or mesh vertices in place (refit); the next query uploads them again."""
+        self._buffers = None
+        self._tri8 = None
+
+    def _leaf_triangles(self):
+        if len(self.prim_ids) == 0:
+            return np.zeros((0, 3, 3), np.float32)
+        return self.mesh.vertices[self.mesh.faces[self.prim_ids]].astype(np.float32)
+
+    # --- queries -------------------------------------------------------------------
+    def intersect(self, origins, directions, tmin=0.0, tmax=np.inf, *, uv=True,
+                  return_steps=False, device=None, local_size=LOCAL_SIZE) -> Hits:
+        """Closest hit per ray, as BVH.intersect (steps: wide nodes visited, triangles
+        tested)."""
+        dev, bufs = self._device_buffers(device)
+        bufs = bufs + (self._tri8_buffer(dev),)
+        ks = []
+        t, prim, u, v, steps = trace_wide(dev, bufs, len(self.nodes), self.width, self.depth,
+                                          origins, directions, tmin, tmax, want_uv=uv,
+                                          count_steps=return_steps, local=local_size,
+                                          kernel_seconds=ks)
+        self.last_kernel_seconds = ks[0] if ks else 0.0
+        return Hits(t, prim, u, v, steps)
+
+    def occluded(self, origins, directions, tmin=0.0, tmax=np.inf, *, device=None,
+                 local_size=LOCAL_SIZE) -> np.ndarray:
+        """True where any triangle is hit with tmin <= t < tmax (stops at the first)."""
+        dev, bufs = self._device_buffers(device)
+        bufs = bufs + (self._tri8_buffer(dev),)
+        ks = []
+        _, hit, _, _, _ = trace_wide(dev, bufs, len(self.nodes), self.width, self.depth,
+                                     origins, directions, tmin, tmax, any_hit=True,
+                                     local=local_size, kernel_seconds=ks)
+        self.last_kernel_seconds = ks[0] if ks else 0.0
+        return hit.astype(bool)
+
+    def refit(self, vertices, changed=None):
+        """New vertex positions, same faces and topology; see bvhcl.refit.refit_wide."""
+        from .refit import refit_wide
+        return refit_wide(self, vertices, changed)
+
+    # --- checks and metrics ----------------------------------------------------------
+    def validate(self) -> "WideBVH":
+        """Checks the wide-node contract; raises InvalidBVH naming the first broken node."""
+        validate_wide(self.nodes, self.prim_ids, self.mesh, self.width)
+        return self
+
+    def node_boxes(self):
+        """(lo, hi) of every node: the union of its children's boxes."""
+        nd = self.nodes
+        valid = nd["child"] != INVALID
+        lo = np.stack([np.where(valid, nd[k], np.inf).min(1) for k in ("lo_x", "lo_y", "lo_z")], 1)
+        hi = np.stack([np.where(valid, nd[k], -np.inf).max(1) for k in ("hi_x", "hi_y", "hi_z")], 1)
+        return lo.astype(np.float32), hi.astype(np.float32)
+
+    def sah(self) -> float:
+        """SAH of the wide tree, normalised by the root's area: traversal_cost per wide
+        node visited, intersection_cost per triangle, as CostModel (cost.py)."""
+        if len(self.nodes) == 0:
+            return 0.0
+        nd = self.nodes
+        lo, hi = self.node_boxes()
+        area = box_areas(lo, hi)
+        leaf = nd["count"] > 0
+        slo = np.stack([nd["lo_x"][leaf], nd["lo_y"][leaf], nd["lo_z"][leaf]], 1)
+        shi = np.stack([nd["hi_x"][leaf], nd["hi_y"][leaf], nd["hi_z"][leaf]], 1)
+        leaf_area = box_areas(slo, shi)
+        total = self.cost.traversal_cost * area.sum() + \
+            self.cost.intersection_cost * (nd["count"][leaf].astype(np.float64) * leaf_area).sum()
+        if area[0] > 0:
+            return float(total / area[0])
+        return float(self.cost.intersection_cost * nd["count"].max())
+
+    def stats(self) -> dict:
+        nd = self.nodes
+        valid = nd["child"] != INVALID if len(nd) else np.zeros((0, self.width), bool)
+        leaf = nd["count"] > 0
+        counts = nd["count"][leaf]
+        return {
+            "method": self.method,
+            "source_method": self.source_method,
+            "width": self.width,
+            "prims": int(len(self.prim_ids)),
+            "sah": self.sah(),
+            "nodes": int(len(nd)),
+            "leaves": int(leaf.sum()),
+            "fill_rate": float(valid.sum(1).mean()) if len(nd) else 0.0,
+            "depth": self.depth,
+            "leaf_size_max": int(counts.max()) if len(counts) else 0,
+            "leaf_size_mean": float(counts.mean()) if len(counts) else 0.0,
+            "bytes": int(nd.nbytes + self.prim_ids.nbytes + 48 * len(self.prim_ids)),
+            "node_bytes": int(nd.nbytes),
+            "traversal_cost": self.cost.traversal_cost,
+            "intersection_cost": self.cost.intersection_cost,
+        }
+
+    # --- files -----------------------------------------------------------------------
+    def save(self, path):
+        """Writes an .npz (versioned); bvhcl.wide.load_wide() reads it back."""
+        meta = {"format": FILE_FORMAT, "version": FILE_VERSION, "width": self.width,
+                "method": self.method, "source_method": self.source_method, "depth": self.depth,
+                "traversal_cost": self.cost.traversal_cost,
+                "intersection_cost": self.cost.intersection_cost,
+                "leaf_size": self.policy.leaf_size, "max_leaf_size": self.policy.max_leaf_size}
+        with open(path, "wb") as f:
+            np.savez(f, meta=np.array(json.dumps(meta)), nodes=self.nodes, prim_ids=self.prim_ids,
+                     vertices=self.mesh.vertices, faces=self.mesh.faces)
+
+
+def load_wide(path, device=None, data=None) -> WideBVH:
+    """Reads a file written by WideBVH.save; ValueError for anything it does not
+    understand. `data`: the file's arrays when the caller (bvhcl.load) already read them."""
+    from .bvh import InvalidBVH
+    path = pathlib.Path(path)
+    if data is None:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except FileNotFoundError:
+            raise ValueError(f"{path}: no such file") from None
+        except Exception as e:
+            raise ValueError(f"{path}: not a readable bvhcl .npz file ({type(e).__name__}: {e})") from None
+    try:
+        meta = json.loads(str(data["meta"]))
+    except (KeyError, ValueError):
+        raise ValueError(f"{path}: no bvhcl metadata (not written by WideBVH.save)") from None
+    if meta.get("format") != FILE_FORMAT:
+        raise ValueError(f"{path}: format {meta.get('format')!r} is not {FILE_FORMAT!r}")
+    if meta.get("version") != FILE_VERSION:
+        raise ValueError(f"{path}: file version {meta.get('version')!r}; this bvhcl reads "
+                         f"wide version {FILE_VERSION}")
+    try:
+        W = int(meta["width"])
+        _check_width(W)
+    except (KeyError, ValueError, TypeError):
+        raise ValueError(f"{path}: bad width {meta.get('width')!r}") from None
+    for key, dtype in (("nodes", wide_dtype(W)), ("prim_ids", np.dtype(np.uint32))):
+        if key not in data:
+            raise ValueError(f"{path}: missing array {key!r}")
+        if data[key].dtype != dtype or data[key].ndim != 1:
+            raise ValueError(f"{path}: array {key!r} has dtype {data[key].dtype} shape "
+                             f"{data[key].shape}, expected 1-d {dtype}")
+    if "vertices" not in data or "faces" not in data:
+        raise ValueError(f"{path}: missing the mesh arrays")
+    try:
+        mesh = Mesh(data["vertices"], data["faces"])
+        wb = WideBVH(mesh, data["nodes"], data["prim_ids"], W, int(meta["depth"]),
+                     meta["method"], meta.get("source_method", "?"),
+                     CostModel(meta["traversal_cost"], meta["intersection_cost"]),
+                     LeafPolicy(meta["leaf_size"], meta["max_leaf_size"]),
+                     device=get_device(device) if device is not None else None)
+        wb.validate()
+        if wide_depths(wb.nodes).max(initial=0) != wb.depth:
+            raise InvalidBVH("recorded depth does not match the tree")
+    except (InvalidBVH, KeyError, ValueError, TypeError) as e:
+        raise ValueError(f"{path}: corrupt bvhcl wide file: {e}") from None
+    return wb
+
+
+# --- checks ------------------------------------------------------------------------
+def wide_depths(nodes) -> np.ndarray:
+    """Depth of every wide node (root 0), one numpy pass per level."""
+    from .bvh import InvalidBVH
+    n = len(nodes)
+    depth = np.zeros(n, np.int64)
+    if n == 0:
+        return depth
+    frontier = np.array([0])
+    d = 0
+    while len(frontier):
+        depth[frontier] = d
+        ch, cnt = nodes["child"][frontier], nodes["count"][frontier]
+        frontier = ch[(cnt == 0) & (ch != INVALID)].astype(np.int64)
+        d += 1
+        if d > n:
+            raise InvalidBVH("node graph has a cycle")
+    return depth
+
+
+def validate_wide(nodes, prim_ids, mesh: Mesh, width: int):
+    """The wide-node contract, checked with numpy; InvalidBVH at the first broken node."""
+    from .bvh import InvalidBVH
+    F, n, W = mesh.n_faces, len(nodes), width
+    if nodes.dtype != wide_dtype(W):
+        raise InvalidBVH(f"nodes have dtype {nodes.dtype}, expected wide_dtype({W})")
+    if len(prim_ids) != F:
+        raise InvalidBVH(f"prim_ids has {len(prim_ids)} entries for {F} faces")
+    if F == 0:
+        if n:
+            raise InvalidBVH("an empty mesh must have no nodes")
+        return
+    if n == 0:
+        raise InvalidBVH("no nodes for a non-empty mesh")
+    child = nodes["child"].astype(np.int64)
+    count = nodes["count"].astype(np.int64)
+    empty = (count == 0) & (child == INVALID)
+    inner = (count == 0) & ~empty
+    leaf = count > 0
+    idx = np.arange(n)[:, None]
+
+    def fail(mask, what):
+        rows = np.flatnonzero(mask.any(1) if mask.ndim == 2 else mask)
+        if len(rows):
+            k = int(rows[0])
+            raise InvalidBVH(f"wide node {k}: {what} (child={child[k].tolist()}, "
+                             f"count={count[k].tolist()}; {len(rows)} nodes affected)")
+
+    fail(~(inner | leaf).any(1), "no children")
+    fail(inner & (child <= idx), "child index not greater than the node's own")
+    fail(inner & (child >= n), "child index past the last node")
+    fail(leaf & (child + count > F), "leaf primitive range past the end of prim_ids")
+    parents = np.bincount(child[inner], minlength=n)
+    if n > 1:
+        bad = np.flatnonzero(parents[1:] != 1)
+        if len(bad):
+            raise InvalidBVH(f"wide node {int(bad[0]) + 1}: referenced by {parents[bad[0] + 1]} "
+                             f"parents, expected 1")
+    if parents[0]:
+        raise InvalidBVH("wide node 0: the root is some node's child")
+    box = np.stack([nodes[k] for k in ("lo_x", "lo_y", "lo_z", "hi_x", "hi_y", "hi_z")], 2)
+    fail(np.isnan(box).any(2) & ~empty, "NaN in a child box")
+    # every primitive slot covered by exactly one leaf, prim_ids a permutation
+    lf, lc = child[leaf], count[leaf]
+    cover = np.zeros(F + 1, np.int64)
+    np.add.at(cover, lf, 1)
+    np.add.at(cover, lf + lc, -1)
+    cover = np.cumsum(cover)[:F]
+    if (cover != 1).any():
+        s = int(np.flatnonzero(cover != 1)[0])
+        owner = np.flatnonzero((leaf & (child <= s) & (s < child + count)).any(1))
+        k = int(owner[0]) if len(owner) else 0
+        raise InvalidBVH(f"wide node {k}: primitive slot {s} is covered by {cover[s]} leaves")
+    seen = np.bincount(prim_ids.astype(np.int64), minlength=F)
+    if len(seen) > F or (seen != 1).any():
+        f = int(np.flatnonzero(seen != 1)[0])
+        raise InvalidBVH(f"prim_ids: face {f} appears {seen[f]} times")
+    # containment: leaf boxes hold their triangles, inner boxes their child's children
+    tri = mesh.vertices[mesh.faces[prim_ids]]
+    tlo, thi = tri.min(axis=1), tri.max(axis=1)
+    rows, cols = np.nonzero(leaf)
+    starts = child[rows, cols]
+    order = np.argsort(starts, kind="stable")
+    rows, cols, starts = rows[order], cols[order], starts[order]
+    llo = np.minimum.reduceat(tlo, starts, axis=0)
+    lhi = np.maximum.reduceat(thi, starts, axis=0)
+    b = box[rows, cols]
+    bad = (b[:, :3] > llo).any(1) | (b[:, 3:] < lhi).any(1)
+    if bad.any():
+        raise InvalidBVH(f"wide node {int(rows[bad].min())}: leaf box does not contain its triangles")
+    rows, cols = np.nonzero(inner)
+    c = child[rows, cols]
+    valid_c = ~empty[c]
+    clo = np.where(valid_c[..., None], box[c, :, :3], np.inf).min(1)
+    chi = np.where(valid_c[..., None], box[c, :, 3:], -np.inf).max(1)
+    b = box[rows, cols]
+    bad = (b[:, :3] > clo).any(1) | (b[:, 3:] < chi).any(1)
+    if bad.any():
+        raise InvalidBVH(f"wide node {int(rows[bad].min())}: child box does not contain its "
+                         f"node's children")
+
+
+# --- traversal ---------------------------------------------------------------------
+def tri_blocks(tris: np.ndarray) -> np.ndarray:
+    """Leaf-ordered triangles (n, 3, 3) in blocks of 8 for the vector leaf test: per
+    block 9 float8 rows v0x v0y v0z v1x ... v2z (36 bytes a triangle; padding lanes 0)."""
+    nb = (len(tris) + 7) // 8
+    out = np.zeros((max(nb, 1) * 8, 3, 3), np.float32)
+    out[:len(tris)] = tris
+    return np.ascontiguousarray(out.reshape(-1, 8, 9).transpose(0, 2, 1))
+
+
+def stack_size(width: int, depth: int) -> int:
+    need = (width - 1) * (depth + 1) + 1
+    for s in STACK_SIZES:
+        if need <= s:
+            return s
+    raise ValueError(f"wide tree depth {depth} needs a traversal stack of {need} > {STACK_SIZES[-1]}")
+
+
+def trace_wide(dev, bufs, n_nodes: int, width: int, depth: int, origins, directions, tmin,
+               tmax, any_hit=False, want_uv=True, count_steps=False, local=LOCAL_SIZE,
+               kernel_seconds=None):
+    import pyopencl as cl
+    nodes_buf, tris_buf, prims_buf, tri8_buf = bufs
+    o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax)
+    n = len(o)
+    defines = {"WIDTH": width, "STACK_SIZE": stack_size(width, depth)}
+    if any_hit:
+        defines["ANY_HIT"] = True
+    if want_uv and not any_hit:
+        defines["WANT_UV"] = True
+    if count_steps:
+        defines["COUNT_STEPS"] = True
+    out_prim = np.full(n, -1 if not any_hit else 0, np.int32)
+    out_t = np.full(n, np.inf, np.float32)
+    out_u = np.zeros(n, np.float32)
+    out_v = np.zeros(n, np.float32)
+    steps = np.zeros((n, 2), np.uint32) if count_steps else None
+    if n == 0 or n_nodes == 0:
+        return out_t, out_prim, out_u, out_v, steps
+    k = dev.kernels("traverse_wide.cl", **defines)["trace_wide"]
+    # Rays and results stay in the caller's numpy arrays (USE_HOST_PTR): on a CPU device
+    # that is zero-copy, where fresh device buffers cost more than the kernel itself;
+    # the blocking maps below make the results visible on any device.
+    mf = cl.mem_flags
+    wrap = lambda a, flags: cl.Buffer(dev.context, flags | mf.USE_HOST_PTR, hostbuf=a)  # noqa: E731
+    ob, db = wrap(o, mf.READ_ONLY), wrap(d, mf.READ_ONLY)
+    tmin_b = wrap(tmin_a, mf.READ_ONLY) if tmin_a is not None else None
+    tmax_b = wrap(tmax_a, mf.READ_ONLY) if tmax_a is not None else None
+    outs = [(out_prim, True), (out_t, not any_hit), (out_u, "WANT_UV" in defines),
+            (out_v, "WANT_UV" in defines), (steps, count_steps)]
+    bufs_out = [wrap(a, mf.WRITE_ONLY) if used else None for a, used in outs]
+    p_b, t_b, u_b, v_b, s_b = bufs_out
+    err = dev.zeros(4)
+    ev = dev.run(k, n, nodes_buf, n_nodes, tris_buf, tri8_buf, prims_buf, ob, db, n, tmin_b, tmax_b,
+                 float(tmin_s), float(tmax_s), t_b, p_b, u_b, v_b, s_b, err, local=local)
+    for (a, _), b in zip(outs, bufs_out):
+        if b is not None:
+            view, _ = cl.enqueue_map_buffer(dev.queue, b, cl.map_flags.READ, 0, a.shape, a.dtype)
+            view.base.release(dev.queue)
+    if dev.read_scalar(err):
+        raise RuntimeError("wide traversal stack overflow: the tree is deeper than its recorded depth")
+    if kernel_seconds is not None:
+        ev.wait()
+        kernel_seconds.append((ev.profile.end - ev.profile.start) * 1e-9)
+    return out_t, out_prim, out_u, out_v, steps
