@@ -1,0 +1,430 @@
+"""Refit (kernels/refit.cl): new vertex positions for the same faces, the tree's topology
+kept and every box recomputed bottom-up on the device.
+
+The canonical layout puts every child after its parent, so the pass runs level by level
+from the deepest: one launch for the leaves (which also regather their triangles into
+the leaf-ordered array that traversal reads), then one launch per level of inner nodes.
+No atomics and no work-item waits on another; each node gets its exact float32 min/max
+from scratch, so the result passes validate() exactly like a fresh build, and a partial
+refit (``changed=``) writes the same bytes a full one would.
+
+Per-tree bookkeeping (parents, depths, the level order, face -> leaf map, the faces on
+the device) is computed once on the first refit and cached on the tree; the topology
+never changes, so later frames only upload vertices and launch kernels."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pyopencl as cl
+
+from .device import Timer
+from .finalize import NODE_DTYPE
+from .mesh import Mesh, _validate
+
+LOCAL = 64
+RUN_LOCAL = 256        # the one work-group of refit_inner_run
+SMALL_LEVEL = 4096     # levels up to this many nodes are batched into runs
+
+
+class _RefitState:
+    """What a refit needs beyond the tree itself; built once per tree (topology)."""
+
+    def __init__(self, bvh):
+        from .bvh import node_depths
+        nodes = bvh.nodes
+        n = len(nodes)
+        count = nodes["count"].astype(np.int64)
+        first = nodes["first"].astype(np.int64)
+        inner = count == 0
+        self.n_nodes = n
+        self.prim_ids = bvh.prim_ids
+        self.inner = inner
+        self.first = first
+        parent = np.full(n, -1, np.int64)
+        ii = np.flatnonzero(inner)
+        parent[first[ii]] = ii
+        parent[first[ii] + 1] = ii
+        self.parent = parent
+        self.depth = node_depths(nodes)
+        leaves = np.flatnonzero(~inner)
+        # leaves in primitive-slot order: the triangle writes then stream through memory
+        self.leaves = leaves[np.argsort(first[leaves], kind="stable")].astype(np.uint32)
+        # inner nodes deepest level first; (begin, n) per level
+        order = ii[np.argsort(-self.depth[ii], kind="stable")]
+        self.inner_order = order.astype(np.uint32)
+        self.inner_levels = _levels(self.depth[order])
+        self.inner_plan = _plan(self.inner_levels)
+        # face -> leaf holding it
+        F = len(bvh.prim_ids)
+        self.slot_of_face = np.empty(F, np.int64)
+        self.slot_of_face[bvh.prim_ids.astype(np.int64)] = np.arange(F)
+        by_first = self.leaves.astype(np.int64)
+        self.leaf_of_slot = np.repeat(by_first, count[by_first])
+        used = np.zeros(len(bvh.mesh.vertices), bool)
+        used[bvh.mesh.faces.ravel()] = True
+        self.used = used
+        self.faces = bvh.mesh.faces
+        self._dev = None
+        self.last_seconds = {}
+
+    def device_lists(self, dev):
+        """Faces, the full refit's lists, on `dev` (uploaded once)."""
+        if self._dev is not dev:
+            self.faces_buf = dev.to_device(self.faces)
+            self.leaves_buf = dev.to_device(self.leaves)
+            self.inner_buf = dev.to_device(self.inner_order)
+            self._dev = dev
+        return self.faces_buf, self.leaves_buf, self.inner_buf
+
+    def scratch(self):
+        if getattr(self, "_scratch", None) is None:
+            self._scratch = (np.zeros(self.n_nodes, bool), np.empty(self.n_nodes, np.int64))
+        return self._scratch
+
+    def matches(self, bvh) -> bool:
+        return self.prim_ids is bvh.prim_ids and self.n_nodes == len(bvh.nodes)
+
+
+def _levels(sorted_depths):
+    """(begin, count) runs of equal depth in an array sorted deepest first."""
+    if len(sorted_depths) == 0:
+        return []
+    cut = np.flatnonzero(np.diff(sorted_depths)) + 1
+    starts = np.concatenate([[0], cut])
+    ends = np.concatenate([cut, [len(sorted_depths)]])
+    return [(int(s), int(e - s)) for s, e in zip(starts, ends)]
+
+
+def _plan(levels, offset=0):
+    """Launch plan for inner levels [(begin, n), ...] (deepest first): big levels get a
+    launch each, consecutive small ones one refit_inner_run. Items: ("level", begin, n)
+    or ("run", level starts as a uint32 array with the end appended)."""
+    plan, run = [], []
+
+    def flush():
+        if run:
+            starts = [b for b, _ in run] + [run[-1][0] + run[-1][1]]
+            plan.append(("run", np.asarray(starts, np.uint32) + np.uint32(offset)))
+            run.clear()
+    for begin, n in levels:
+        if n <= SMALL_LEVEL:
+            run.append((begin, n))
+        else:
+            flush()
+            plan.append(("level", offset + begin, n))
+    flush()
+    return plan
+
+
+def _run_inner(dev, ks, plan, list_buf, nodes_buf, copy_out, out_buf, timer):
+    for item in plan:
+        if item[0] == "level":
+            _, begin, n = item
+            dev.run(ks["refit_inner"], n, list_buf, begin, n, nodes_buf, copy_out, out_buf,
+                    local=LOCAL, timer=timer, stage="refit")
+        else:
+            starts = item[1]
+            dev.run(ks["refit_inner_run"], RUN_LOCAL, list_buf, dev.to_device(starts),
+                    len(starts) - 1, nodes_buf, copy_out, out_buf, local=RUN_LOCAL,
+                    timer=timer, stage="refit")
+
+
+def _state(bvh) -> _RefitState:
+    st = getattr(bvh, "_refit_state", None)
+    if st is None or not st.matches(bvh):
+        st = _RefitState(bvh)
+        bvh._refit_state = st
+    return st
+
+
+def check_vertices(mesh: Mesh, vertices, used=None) -> np.ndarray:
+    """New positions for `mesh`'s faces as a fresh float32 (V, 3) array; ValueError (the
+    BVH untouched) for a wrong shape or count, a non-numeric dtype, or NaN/Inf in a
+    vertex that a face uses (bvhcl.mesh's checks and messages)."""
+    v = np.asarray(vertices)
+    V = len(mesh.vertices)
+    if v.dtype == object or not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
+        raise ValueError(f"vertices: expected a float array, got dtype {v.dtype}")
+    if v.shape != (V, 3):
+        raise ValueError(f"vertices: expected shape ({V}, 3) (the mesh's vertex count; refit "
+                         f"keeps the faces), got {v.shape}")
+    v32 = _aligned_empty((V, 3))                # never alias the caller's array
+    with np.errstate(over="ignore"):            # overflow to Inf is reported below
+        v32[...] = v
+    if not np.isfinite(v32).all():              # (a flat test: 20x faster than per row)
+        finite = np.isfinite(v32).all(axis=1)
+        if used is None:
+            used = np.zeros(V, bool)
+            used[mesh.faces.ravel()] = True
+        if not finite[used].all():
+            _validate(v, mesh.faces)        # raises with the mesh module's message
+            raise ValueError("vertices: NaN or Inf in a vertex that a face uses")
+    return v32
+
+
+def _aligned_empty(shape, align=4096):
+    """float32 array on a page boundary, so a CPU OpenCL device can use it in place."""
+    nbytes = int(np.prod(shape)) * 4
+    raw = np.empty(nbytes + align, np.uint8)
+    off = (-raw.ctypes.data) % align
+    return raw[off:off + nbytes].view(np.float32).reshape(shape)
+
+
+def _upload_vertices(dev, v32):
+    """On a CPU device the kernels read the host array in place (no 8 MB copy per frame
+    on a 1.3M-triangle mesh); the buffer lives only for this refit."""
+    if dev.is_cpu and v32.size:
+        return cl.Buffer(dev.context, cl.mem_flags.READ_ONLY | cl.mem_flags.USE_HOST_PTR,
+                         hostbuf=v32)
+    return dev.to_device(v32)
+
+
+def check_changed(changed, n_faces: int) -> np.ndarray:
+    """Face indices from a list of indices or a bool mask over faces (ValueError else)."""
+    c = np.asarray(changed)
+    if c.dtype == bool:
+        if c.shape != (n_faces,):
+            raise ValueError(f"changed: a bool mask must have shape ({n_faces},) (one per face), "
+                             f"got {c.shape}")
+        return np.flatnonzero(c)
+    if c.size == 0:
+        return np.zeros(0, np.int64)
+    if not np.issubdtype(c.dtype, np.integer) or c.ndim != 1:
+        raise ValueError(f"changed: expected 1-d face indices or a bool mask over the faces, "
+                         f"got dtype {c.dtype} shape {c.shape}")
+    if c.min() < 0 or c.max() >= n_faces:
+        bad = c[(c < 0) | (c >= n_faces)]
+        raise ValueError(f"changed: {len(bad)} face indices out of range [0, {n_faces}); "
+                         f"first is {int(bad[0])}")
+    return c.astype(np.int64)
+
+
+def changed_faces(mesh: Mesh, vertices) -> np.ndarray:
+    """Indices of the faces of `mesh` that have a vertex whose position differs in
+    `vertices`: the `changed=` argument for a frame where only some vertices move."""
+    moved = np.any(np.asarray(vertices, np.float32) != mesh.vertices, axis=1)
+    return np.flatnonzero(moved[mesh.faces].any(axis=1))
+
+
+def _with_vertices(mesh: Mesh, v32: np.ndarray) -> Mesh:
+    """A Mesh sharing `mesh`'s (already validated) faces, without re-checking them."""
+    m = Mesh.__new__(Mesh)
+    m.vertices, m.faces = v32, mesh.faces
+    return m
+
+
+def refit(bvh, vertices, changed=None):
+    """Moves the tree's mesh to `vertices` ((V, 3), same V and faces) and updates every
+    box bottom-up: bvh.nodes (in place), the device node and triangle buffers, and
+    bvh.mesh (a new Mesh holding a copy of `vertices`).
+
+    changed: None (refit everything), or the faces whose vertices moved (indices or a
+    bool mask over faces): only the leaves holding them and their ancestors are
+    recomputed; faces not listed must keep their positions. An empty `changed` returns
+    at once and leaves the BVH as it is; so does a frame whose vertices equal the current
+    ones (one comparison pass, no kernels). Bad input raises ValueError before anything is
+    touched. Returns the BVH; per-stage device seconds of the last refit are in
+    ``bvh._refit_state.last_seconds``."""
+    mesh = bvh.mesh
+    F = mesh.n_faces
+    faces_changed = None if changed is None else check_changed(changed, F)
+    if faces_changed is not None and len(faces_changed) == 0:
+        return bvh                                  # nothing moved: touch nothing
+    if F == 0:
+        bvh.mesh = _with_vertices(mesh, check_vertices(mesh, vertices))
+        return bvh
+    st = _state(bvh)
+    v32 = check_vertices(mesh, vertices, st.used)
+    if faces_changed is None and np.array_equal(v32, mesh.vertices):
+        return bvh                                  # identical frame: one compare, no kernels
+    bvh.sah_at_build                                # pin the build-time SAH before boxes move
+    t0 = time.perf_counter()
+    dev, bufs = bvh._device_buffers()
+    tris_buf = _own_tris(bvh, st, dev, bufs)
+    nodes_buf, _, prims_buf = bvh._buffers
+    ks = dev.kernels("refit.cl")
+    faces_buf, leaves_buf, inner_buf = st.device_lists(dev)
+    vbuf = _upload_vertices(dev, v32)
+    timer = Timer()
+    if faces_changed is None:
+        dev.run(ks["refit_leaves"], len(st.leaves), leaves_buf, 0, len(st.leaves), vbuf, faces_buf,
+                prims_buf, nodes_buf, tris_buf, 0, nodes_buf, local=LOCAL, timer=timer,
+                stage="refit")
+        _run_inner(dev, ks, st.inner_plan, inner_buf, nodes_buf, 0, nodes_buf, timer)
+        nodes = bvh.nodes
+        if not (nodes.flags.writeable and nodes.flags.c_contiguous):
+            nodes = np.empty(st.n_nodes, NODE_DTYPE)
+        cl.enqueue_copy(dev.queue, nodes, nodes_buf)
+    else:
+        dirty = _dirty_nodes(st, faces_changed)
+        leaves = dirty[~st.inner[dirty]]
+        leaves = leaves[np.argsort(st.first[leaves], kind="stable")]
+        inner = dirty[st.inner[dirty]]
+        inner = inner[np.argsort(-st.depth[inner], kind="stable")]
+        order = np.concatenate([leaves, inner]).astype(np.uint32)
+        list_buf = dev.to_device(order)
+        out_buf = dev.empty(32 * len(order))
+        dev.run(ks["refit_leaves"], len(leaves), list_buf, 0, len(leaves), vbuf, faces_buf,
+                prims_buf, nodes_buf, tris_buf, 1, out_buf, local=LOCAL, timer=timer,
+                stage="refit")
+        _run_inner(dev, ks, _plan(_levels(st.depth[inner]), offset=len(leaves)), list_buf,
+                   nodes_buf, 1, out_buf, timer)
+        out = dev.read(out_buf, NODE_DTYPE, len(order))
+        nodes = bvh.nodes if bvh.nodes.flags.writeable else bvh.nodes.copy()
+        _scatter_rows(nodes, order, out)
+    bvh.nodes = nodes
+    bvh.mesh = _with_vertices(mesh, v32)
+    st.last_seconds = timer.seconds()
+    st.last_seconds["wall"] = time.perf_counter() - t0
+    return bvh
+
+
+def _scatter_rows(nodes, rows, values):
+    """nodes[rows] = values for structured rows, through a plain uint32 view (numpy's
+    structured fancy assignment is ~10x slower)."""
+    if nodes.flags.c_contiguous:
+        w = nodes.dtype.itemsize // 4
+        nodes.view(np.uint32).reshape(-1, w)[rows] = values.view(np.uint32).reshape(-1, w)
+    else:
+        nodes[rows] = values
+
+
+def _dirty_nodes(st: _RefitState, faces: np.ndarray) -> np.ndarray:
+    """The leaves holding `faces` and all their ancestors (sorted node indices)."""
+    return _mark_ancestors(st.parent, st.leaf_of_slot[st.slot_of_face[faces]], st.n_nodes,
+                           st.scratch())
+
+
+def _mark_ancestors(parent, start, n, scratch=None):
+    """Sorted indices of the nodes in `start` and all their ancestors, one numpy step
+    per level. Duplicates (siblings sharing a parent) drop out through a scratch
+    array, in O(frontier) without sorting or hashing. scratch: a cached (mark, slot)
+    pair of length n (fresh arrays cost page faults on every call)."""
+    if scratch is None:
+        scratch = (np.zeros(n, bool), np.empty(n, np.int64))
+    mark, slot = scratch
+    mark[:] = False
+    cur = np.unique(start)
+    mark[cur] = True
+    while len(cur):
+        p = parent[cur]
+        p = p[p >= 0]
+        p = p[~mark[p]]
+        slot[p] = np.arange(len(p))
+        p = p[slot[p] == np.arange(len(p))]          # keep one copy of each
+        mark[p] = True
+        cur = p
+    return np.flatnonzero(mark)
+
+
+class _WideRefitState:
+    """Wide-tree bookkeeping: levels of wide nodes, parents, face -> owning node."""
+
+    def __init__(self, wide):
+        from .wide import INVALID, wide_depths
+        nodes = wide.nodes
+        n = len(nodes)
+        child = nodes["child"].astype(np.int64)
+        count = nodes["count"].astype(np.int64)
+        inner = (count == 0) & (child != INVALID)
+        self.n_nodes = n
+        self.prim_ids = wide.prim_ids
+        self.depth = wide_depths(nodes)
+        rows, cols = np.nonzero(inner)
+        self.parent = np.full(n, -1, np.int64)
+        self.parent[child[rows, cols]] = rows
+        order = np.argsort(-self.depth, kind="stable")
+        self.order = order.astype(np.uint32)
+        self.levels = _levels(self.depth[order])
+        F = len(wide.prim_ids)
+        self.slot_of_face = np.empty(F, np.int64)
+        self.slot_of_face[wide.prim_ids.astype(np.int64)] = np.arange(F)
+        rows, cols = np.nonzero(count > 0)
+        starts = child[rows, cols]
+        by = np.argsort(starts, kind="stable")
+        self.owner_of_slot = np.repeat(rows[by], count[rows[by], cols[by]])
+        used = np.zeros(len(wide.mesh.vertices), bool)
+        used[wide.mesh.faces.ravel()] = True
+        self.used = used
+        self.faces = wide.mesh.faces
+        self._dev = None
+        self.last_seconds = {}
+
+    matches = _RefitState.matches
+    scratch = _RefitState.scratch
+
+    def device_lists(self, dev):
+        if self._dev is not dev:
+            self.faces_buf = dev.to_device(self.faces)
+            self.order_buf = dev.to_device(self.order)
+            self._dev = dev
+        return self.faces_buf, self.order_buf
+
+
+def _own_tris(tree, st, dev, buffers):
+    """A collapse shares the binary tree's triangle buffer with its wide tree; the first
+    refit of either gives it a buffer of its own (a device copy), so refitting one never
+    moves the other's triangles under its boxes."""
+    nodes_buf, tris_buf, prims_buf = buffers
+    if getattr(st, "tris_buf", None) is not tris_buf:
+        own = dev.empty(48 * len(tree.prim_ids))
+        cl.enqueue_copy(dev.queue, own, tris_buf, byte_count=48 * len(tree.prim_ids))
+        tree._buffers = (nodes_buf, own, prims_buf)
+        st.tris_buf = own
+    return st.tris_buf
+
+
+def refit_wide(wide, vertices, changed=None):
+    """WideBVH refit: as refit() for a binary tree, on the wide layout. The wide nodes
+    are updated level by level, deepest first, one work-item per wide node recomputing
+    all its slots; changed= recomputes only the nodes whose leaf slots hold changed
+    faces, and their ancestors."""
+    mesh = wide.mesh
+    F = mesh.n_faces
+    faces_changed = None if changed is None else check_changed(changed, F)
+    if faces_changed is not None and len(faces_changed) == 0:
+        return wide
+    if F == 0:
+        wide.mesh = _with_vertices(mesh, check_vertices(mesh, vertices))
+        return wide
+    st = getattr(wide, "_refit_state", None)
+    if st is None or not st.matches(wide):
+        st = _WideRefitState(wide)
+        wide._refit_state = st
+    v32 = check_vertices(mesh, vertices, st.used)
+    t0 = time.perf_counter()
+    dev, bufs = wide._device_buffers()
+    tris_buf = _own_tris(wide, st, dev, bufs)
+    nodes_buf, _, prims_buf = wide._buffers
+    W = wide.width
+    k = dev.kernels("refit.cl", WIDTH=W)["refit_wide"]
+    faces_buf, order_buf = st.device_lists(dev)
+    vbuf = _upload_vertices(dev, v32)
+    timer = Timer()
+    dt = wide.nodes.dtype
+    if faces_changed is None:
+        for begin, n in st.levels:
+            dev.run(k, n, order_buf, begin, n, vbuf, faces_buf, prims_buf, nodes_buf, tris_buf,
+                    0, nodes_buf, local=LOCAL, timer=timer, stage="refit")
+        nodes = wide.nodes
+        if not (nodes.flags.writeable and nodes.flags.c_contiguous):
+            nodes = np.empty(st.n_nodes, dt)
+        cl.enqueue_copy(dev.queue, nodes, nodes_buf)
+    else:
+        dirty = _mark_ancestors(st.parent, st.owner_of_slot[st.slot_of_face[faces_changed]],
+                                st.n_nodes, st.scratch())
+        order = dirty[np.argsort(-st.depth[dirty], kind="stable")]
+        list_buf = dev.to_device(order.astype(np.uint32))
+        out_buf = dev.empty(dt.itemsize * len(order))
+        for begin, n in _levels(st.depth[order]):
+            dev.run(k, n, list_buf, begin, n, vbuf, faces_buf, prims_buf, nodes_buf, tris_buf,
+                    1, out_buf, local=LOCAL, timer=timer, stage="refit")
+        out = dev.read(out_buf, dt, len(order))
+        nodes = wide.nodes if wide.nodes.flags.writeable else wide.nodes.copy()
+        _scatter_rows(nodes, order, out)
+    wide.nodes = nodes
+    wide.mesh = _with_vertices(mesh, v32)
+    st.last_seconds = timer.seconds()
+    st.last_seconds["wall"] = time.perf_counter() - t0
+    return wide

@@ -1,0 +1,309 @@
+"""Refit (bvhcl.refit), the animated scenes and DynamicBVH: refitted trees validate and
+agree with Embree built on the same deformed frame; partial refit equals full refit;
+bad input is rejected with the BVH intact; the policies refit or rebuild as they should."""
+import numpy as np
+import pytest
+
+import bvhcl
+from bvhcl import animation, rays, scenes
+from bvhcl.refit import changed_faces
+from bvhcl.reference import EmbreeReference, compare_hits
+
+from helpers import check_build
+
+METHODS = bvhcl.methods()
+
+
+def small_animations():
+    return [animation.cloth(16, frames=12),
+            animation.twist(scenes.icosphere(3), frames=12),
+            animation.explosion(frames=12, subdivisions=3, fragments=12)]
+
+
+def snapshot(bvh):
+    dev, (nb, tb, pb) = bvh._device_buffers()
+    tris = dev.read(tb, np.float32, 12 * len(bvh.prim_ids))
+    return bvh.nodes.tobytes(), tris.tobytes(), bvh.mesh
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_refit_matches_embree(method):
+    anim = animation.twist(scenes.icosphere(3), frames=10)
+    bvh = bvhcl.build(anim.mesh, method=method)
+    depth = bvh.depth
+    v = anim.frame(9)
+    assert bvh.refit(v) is bvh
+    new_mesh = bvhcl.Mesh(v, anim.mesh.faces)
+    assert np.array_equal(bvh.mesh.vertices, new_mesh.vertices)
+    assert bvh.depth == depth
+    check_build(bvh, new_mesh, n_random=2000, camera=32, brute=False)
+    v[:] = 0                      # the tree keeps its own copy of the positions
+    bvh.validate()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_refit_animations(method):
+    for anim in small_animations():
+        bvh = bvhcl.build(anim.mesh, method=method)
+        for k in range(1, anim.n_frames, 3):
+            bvh.refit(anim.frame(k)).validate()
+        mesh = anim.mesh_at(anim.n_frames - 1)
+        bvh.refit(mesh.vertices)
+        ref = EmbreeReference(mesh)
+        o, d = rays.camera_rays(mesh, 24, 24)
+        assert compare_hits(bvh.intersect(o, d), ref.intersect(o, d))["mismatches"] == 0, anim.name
+        o, d = rays.inward_rays(mesh, 1000, seed=2)
+        assert compare_hits(bvh.intersect(o, d), ref.intersect(o, d))["mismatches"] == 0, anim.name
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_refit_back_to_rest_equals_build(method):
+    mesh = scenes.icosphere(3)
+    bvh = bvhcl.build(mesh, method=method)
+    built = bvh.nodes.copy()
+    sah0 = bvh.stats()["sah"]
+    bvh.refit(mesh.vertices * np.array([3.0, 1.0, 0.2], np.float32) + 0.1 * np.sin(7 * mesh.vertices))
+    st = bvh.stats()
+    assert st["sah_at_build"] == pytest.approx(sah0)
+    assert st["sah"] != pytest.approx(sah0)
+    assert bvh.degradation == pytest.approx(st["sah"] / sah0)
+    bvh.refit(mesh.vertices)         # exact min/max boxes: back to the build's bytes
+    assert bvh.nodes.tobytes() == built.tobytes()
+    assert bvh.degradation == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_partial_refit_equals_full(method):
+    mesh = scenes.icosphere(4)
+    rng = np.random.default_rng(0)
+    v = mesh.vertices.copy()
+    moved = rng.choice(len(v), 200, replace=False)
+    v[moved] += rng.normal(scale=0.05, size=(200, 3)).astype(np.float32)
+    faces = changed_faces(mesh, v)
+    assert 0 < len(faces) < mesh.n_faces
+    full = bvhcl.build(mesh, method=method).refit(v)
+    by_index = bvhcl.build(mesh, method=method).refit(v, changed=faces)
+    mask = np.zeros(mesh.n_faces, bool)
+    mask[faces] = True
+    by_mask = bvhcl.build(mesh, method=method).refit(v, changed=mask)
+    want = snapshot(full)
+    for part in (by_index, by_mask):
+        got = snapshot(part)
+        assert got[0] == want[0], "nodes differ from a full refit"
+        assert got[1] == want[1], "leaf-ordered triangles differ from a full refit"
+        assert np.array_equal(got[2].vertices, v)
+    check_build(by_index, bvhcl.Mesh(v, mesh.faces), n_random=1500, camera=24, brute=False)
+    # the next frame, partially again, still matches a full refit
+    v2 = v.copy()
+    v2[moved[:20]] -= 0.1
+    f2 = changed_faces(by_index.mesh, v2)
+    assert snapshot(by_index.refit(v2, changed=f2))[0] == snapshot(full.refit(v2))[0]
+
+
+def test_empty_changed_touches_nothing():
+    mesh = scenes.icosphere(2)
+    bvh = bvhcl.build(mesh, method=METHODS[0])
+    before = snapshot(bvh)
+    for empty in ([], np.zeros(0, np.int64), np.zeros(mesh.n_faces, bool)):
+        assert bvh.refit(mesh.vertices + 1, changed=empty) is bvh
+        after = snapshot(bvh)
+        assert after[0] == before[0] and after[1] == before[1] and after[2] is before[2]
+    assert getattr(bvh, "_refit_state", None) is None       # not even the bookkeeping
+
+
+def test_bad_input_leaves_bvh_intact():
+    mesh = scenes.icosphere(2)
+    bvh = bvhcl.build(mesh, method=METHODS[0])
+    bvh.refit(mesh.vertices * 1.5)           # a refit first, so cached state exists too
+    before = snapshot(bvh)
+    o, d = rays.random_rays(bvh.mesh, 500)
+    hits0 = bvh.intersect(o, d)
+    V = len(mesh.vertices)
+    nan = mesh.vertices.copy()
+    nan[int(mesh.faces[3, 1])] = np.nan
+    inf = mesh.vertices.copy()
+    inf[int(mesh.faces[0, 0]), 2] = np.inf
+    bad = {
+        "too few vertices": (mesh.vertices[:-1], None, "vertices"),
+        "too many vertices": (np.concatenate([mesh.vertices, [[0, 0, 0]]]), None, "vertices"),
+        "shape (V, 2)": (mesh.vertices[:, :2], None, "vertices"),
+        "flat": (mesh.vertices.ravel(), None, "vertices"),
+        "strings": (np.full((V, 3), "x"), None, "vertices"),
+        "NaN": (nan, None, "NaN"),
+        "Inf": (inf, None, "NaN or Inf"),
+        "NaN partial": (nan, [0, 1, 2], "NaN"),
+        "overflow": (mesh.vertices.astype(np.float64) * 1e300, None, "float32"),
+        "changed out of range": (mesh.vertices, [0, mesh.n_faces], "changed"),
+        "changed negative": (mesh.vertices, [-1], "changed"),
+        "changed mask shape": (mesh.vertices, np.ones(3, bool), "changed"),
+        "changed floats": (mesh.vertices, [0.5], "changed"),
+    }
+    for name, (v, changed, word) in bad.items():
+        with pytest.raises(ValueError, match=word):
+            bvh.refit(v, changed=changed)
+        after = snapshot(bvh)
+        assert after[0] == before[0] and after[1] == before[1] and after[2] is before[2], name
+    hits1 = bvh.intersect(o, d)
+    assert np.array_equal(hits0.prim, hits1.prim) and np.array_equal(hits0.t, hits1.t)
+    bvh.validate()
+
+
+def test_unused_vertex_may_be_nan():
+    mesh = scenes.icosphere(2)
+    v = np.concatenate([mesh.vertices, [[0, 0, 0]]])
+    m = bvhcl.Mesh(v, mesh.faces)
+    bvh = bvhcl.build(m, method=METHODS[0])
+    v2 = v * 2
+    v2[-1] = np.nan
+    bvh.refit(v2).validate()
+
+
+def test_empty_mesh_refit():
+    mesh = bvhcl.Mesh(np.zeros((4, 3)), np.zeros((0, 3), int))
+    bvh = bvhcl.build(mesh, method=METHODS[0])
+    bvh.refit(np.ones((4, 3))).validate()
+    with pytest.raises(ValueError, match="vertices"):
+        bvh.refit(np.ones((3, 3)))
+
+
+def test_animations_are_lazy_and_sized():
+    for anim in animation.all_animations():
+        assert anim.n_frames == 60
+        f = anim.frame(59)
+        assert f.shape == anim.mesh.vertices.shape and f.dtype == np.float32
+        assert np.isfinite(f).all()
+        assert not np.array_equal(f, anim.frame(0))
+        with pytest.raises(ValueError):
+            anim.frame(60)
+
+
+def test_dynamic_fixed_policies():
+    anim = animation.twist(scenes.icosphere(2), frames=6)
+    for policy, refits, rebuilds in (("refit", 5, 0), ("rebuild", 0, 5)):
+        dyn = bvhcl.DynamicBVH(anim.mesh, policy=policy)
+        for k in range(1, 6):
+            dyn.update(anim.frame(k)).validate()
+        st = dyn.stats()
+        assert (st["refits"], st["rebuilds"], st["frames"]) == (refits, rebuilds, 5)
+        assert np.array_equal(dyn.bvh.mesh.vertices, anim.frame(5))
+    with pytest.raises(ValueError, match="policy"):
+        bvhcl.DynamicBVH(anim.mesh, policy="sometimes")
+
+
+def test_dynamic_auto_refits_small_and_rebuilds_large():
+    # a cloth that barely moves, with few rays per frame: a rebuild never pays
+    cloth = animation.cloth(16, frames=10, amplitude=0.005)
+    dyn = bvhcl.DynamicBVH(cloth.mesh, rays_per_frame=1000)
+    for k in range(1, 10):
+        dyn.update(cloth.frame(k))
+    assert dyn.rebuilds == 0 and dyn.refits == 9
+    # still frames cost nothing extra at any ray count
+    dyn = bvhcl.DynamicBVH(cloth.mesh, rays_per_frame=10**9)
+    for k in range(5):
+        dyn.update(cloth.mesh.vertices)
+    assert dyn.rebuilds == 0
+    # an explosion traced by many rays: the degraded tree costs far more than rebuilds
+    boom = animation.explosion(frames=10, subdivisions=3, fragments=12)
+    dyn = bvhcl.DynamicBVH(boom.mesh, rays_per_frame=10**8)
+    for k in range(1, 10):
+        dyn.update(boom.frame(k)).validate()
+        assert dyn.bvh.degradation < 1.5 or dyn.history[-1]["action"] == "refit"
+    assert dyn.rebuilds >= 5, dyn.stats()
+    # a degradation cap rebuilds regardless of ray counts
+    dyn = bvhcl.DynamicBVH(boom.mesh, rays_per_frame=0, max_degradation=1.2)
+    for k in range(1, 10):
+        dyn.update(boom.frame(k))
+    assert dyn.rebuilds >= 1
+
+
+@pytest.mark.parametrize("width", [4, 8])
+@pytest.mark.parametrize("method", METHODS)
+def test_wide_refit(method, width):
+    anim = animation.twist(scenes.icosphere(3), frames=10)
+    bvh = bvhcl.build(anim.mesh, method=method)
+    wide = bvh.collapse(width)
+    v = anim.frame(9)
+    assert wide.refit(v) is wide
+    wide.validate()
+    mesh = bvhcl.Mesh(v, anim.mesh.faces)
+    ref = EmbreeReference(mesh)
+    for o, d in (rays.camera_rays(mesh, 24, 24), rays.random_rays(mesh, 1500, seed=4)):
+        assert compare_hits(wide.intersect(o, d), ref.intersect(o, d))["mismatches"] == 0
+    # the binary tree it came from shares nothing that moved: still right for the rest pose
+    check_build(bvh, anim.mesh, n_random=800, camera=16, brute=False)
+    # partial equals full, back to the rest pose equals the collapse
+    v2 = v.copy()
+    v2[:40] += 0.05
+    full = bvhcl.build(anim.mesh, method=method).collapse(width).refit(v2)
+    part = bvhcl.build(anim.mesh, method=method).collapse(width)
+    part.refit(v2, changed=changed_faces(anim.mesh, v2))
+    assert part.nodes.tobytes() == full.nodes.tobytes()
+    assert wide.refit(anim.mesh.vertices).nodes.tobytes() == bvh.collapse(width).nodes.tobytes()
+    with pytest.raises(ValueError, match="vertices"):
+        wide.refit(v[:-1])
+
+
+OCLGRIND_SCRIPT = r'''
+import json, numpy as np, bvhcl
+from bvhcl import scenes
+from bvhcl.refit import changed_faces
+dev = bvhcl.get_device("oclgrind")
+ran = []
+for mesh in (scenes.icosphere(1), bvhcl.Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]])):
+    v = mesh.vertices * 1.5
+    v[:2] += 0.1
+    faces = changed_faces(mesh, v)
+    bvh = bvhcl.build(mesh, method="midpoint", leaf_size=2, device=dev)
+    trees = [bvh, bvh.collapse(4), bvh.collapse(8)]
+    for t in trees:
+        t.refit(v, changed=faces).validate()
+        t.refit(v * 0.5).validate()
+        ran.append(type(t).__name__)
+    bvhcl.refit.SMALL_LEVEL = 0                # per-level launches too
+    bvh = bvhcl.build(mesh, method="midpoint", leaf_size=2, device=dev)
+    bvh.refit(v, changed=faces).validate()
+    bvh.refit(v * 0.5).validate()
+    bvhcl.refit.SMALL_LEVEL = 4096
+print(json.dumps(ran))
+'''
+
+
+@pytest.mark.oclgrind
+def test_refit_kernels_clean_under_oclgrind():
+    """Full and partial refit, binary and wide, under Oclgrind: no out-of-bounds access,
+    no data race, no API misuse (the report parser is test_oclgrind's)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from test_oclgrind import oclgrind_device, reports
+    if oclgrind_device() is None:
+        pytest.skip("Oclgrind platform not installed")
+    env = dict(os.environ, OCLGRIND_DATA_RACES="1", OCLGRIND_CHECK_API="1")
+    env.pop("BVHCL_DEVICE", None)
+    p = subprocess.run([sys.executable, "-c", OCLGRIND_SCRIPT], env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert json.loads(p.stdout.strip().splitlines()[-1]).count("WideBVH") == 4
+    found = [(w, k) for w, k in reports(p.stderr) if k.startswith("refit")]
+    assert not found, found
+
+
+@pytest.mark.parametrize("small_level", [0, 16])
+def test_launch_plans_agree(small_level, monkeypatch):
+    """Per-level launches, single-work-group runs of small levels, and mixes of the two
+    write the same nodes (full and partial refits)."""
+    from bvhcl import refit as refit_module
+    mesh = scenes.icosphere(4)
+    v = mesh.vertices * np.float32(1.2)
+    v[:300] += 0.03
+    faces = changed_faces(mesh, v)
+    want_full = bvhcl.build(mesh, method="lbvh" if "lbvh" in METHODS else METHODS[0]).refit(v)
+    want_part = bvhcl.build(mesh, method=want_full.method).refit(v, changed=faces)
+    monkeypatch.setattr(refit_module, "SMALL_LEVEL", small_level)
+    full = bvhcl.build(mesh, method=want_full.method).refit(v)
+    part = bvhcl.build(mesh, method=want_full.method).refit(v, changed=faces)
+    kinds = {item[0] for item in full._refit_state.inner_plan}
+    assert "level" in kinds and (small_level == 0) == ("run" not in kinds)
+    assert full.nodes.tobytes() == want_full.nodes.tobytes()
+    assert part.nodes.tobytes() == want_part.nodes.tobytes() == want_full.nodes.tobytes()
