@@ -10,6 +10,7 @@ import numpy as np
 
 from . import traverse
 from .builders import LeafPolicy, get_builder
+from .builders.auto import choose as choose_method
 from .cost import CostModel, box_areas, sah_cost
 from .device import Timer, get_device
 from .finalize import NODE_DTYPE, finalize
@@ -152,8 +153,9 @@ class BVH:
                      vertices=self.mesh.vertices, faces=self.mesh.faces)
 
 
-def load(path, device=None) -> BVH:
-    """Reads a file written by BVH.save; ValueError for anything it does not understand."""
+def load(path, device=None):
+    """Reads a file written by BVH.save or WideBVH.save (a BVH or a WideBVH); ValueError
+    for anything it does not understand."""
     path = pathlib.Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -166,6 +168,11 @@ def load(path, device=None) -> BVH:
         meta = json.loads(str(data["meta"]))
     except (KeyError, ValueError):
         raise ValueError(f"{path}: no bvhcl metadata (not written by BVH.save)") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: no bvhcl metadata (not written by BVH.save)")
+    from . import wide
+    if meta.get("format") == wide.FILE_FORMAT:
+        return wide.load_wide(path, device, data)
     if meta.get("format") != FILE_FORMAT:
         raise ValueError(f"{path}: format {meta.get('format')!r} is not {FILE_FORMAT!r}")
     if meta.get("version") != FILE_VERSION:
@@ -184,7 +191,7 @@ def load(path, device=None) -> BVH:
         bvh = BVH(mesh, data["nodes"], data["prim_ids"], int(meta["depth"]), meta["method"],
                   meta.get("options", {}),
                   CostModel(meta["traversal_cost"], meta["intersection_cost"]),
-                  LeafPolicy(meta["leaf_size"], meta["max_leaf_size"]),
+                  LeafPolicy(_meta_int(meta, "leaf_size"), _meta_int(meta, "max_leaf_size")),
                   device=get_device(device) if device is not None else None)
         bvh.validate()
         if node_depths(bvh.nodes).max(initial=0) != bvh.depth:
@@ -192,6 +199,23 @@ def load(path, device=None) -> BVH:
     except (InvalidBVH, KeyError, ValueError, TypeError) as e:
         raise ValueError(f"{path}: corrupt bvhcl file: {e}") from None
     return bvh
+
+
+def _meta_int(meta, key) -> int:
+    v = meta[key]
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise ValueError(f"metadata {key!r} is {v!r}, expected an integer")
+    return v
+
+
+def single_leaf(mesh: Mesh) -> np.ndarray:
+    """The whole tree of a scene with at most leaf_size faces: one leaf over them all."""
+    tri = mesh.vertices[mesh.faces]
+    node = np.zeros(1, NODE_DTYPE)
+    node["lo"] = tri.reshape(-1, 3).min(axis=0)
+    node["hi"] = tri.reshape(-1, 3).max(axis=0)
+    node["count"] = mesh.n_faces
+    return node
 
 
 def node_depths(nodes) -> np.ndarray:
@@ -259,6 +283,9 @@ def validate_tree(nodes, prim_ids, mesh: Mesh):
         owners = np.flatnonzero(~inner & (first <= s) & (s < first + count))
         k = int(owners[0]) if len(owners) else int(np.flatnonzero(~inner)[0])
         raise InvalidBVH(f"node {k}: primitive slot {s} is covered by {cover[s]} leaves")
+    if len(prim_ids) and int(prim_ids.max()) >= F:     # before bincount: no huge allocation
+        raise InvalidBVH(f"prim_ids: entry {int(np.argmax(prim_ids >= F))} is "
+                         f"{int(prim_ids.max())}, past the {F} faces")
     seen = np.bincount(prim_ids.astype(np.int64), minlength=F)
     if len(seen) > F or (seen != 1).any():
         f = int(np.flatnonzero(seen != 1)[0])
@@ -291,11 +318,18 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
     """Builds a BVH on an OpenCL device.
 
     mesh: a Mesh, (vertices, faces), an (n, 3, 3) array, a trimesh.Trimesh or a path.
-    method: a registered builder (bvhcl.methods()). leaf_size (4): nodes with at most
+    method: a registered builder (bvhcl.methods()), or "auto" with option quality =
+    "fast" | "balanced" (default) | "high" (bvhcl.builders.auto.TABLE picks the builder
+    from the scene size; bvh.method tells which). A scene of at most leaf_size faces is
+    one leaf, built without any kernel launch. leaf_size (4): nodes with at most
     this many primitives become leaves. max_leaf_size (default max(8, leaf_size)): the
     largest leaf that SAH termination or collapse may make. traversal_cost (1.0),
     intersection_cost (1.0): the SAH cost model. Other keyword options go to the builder."""
     mesh = as_mesh(mesh)
+    requested = method
+    if method == "auto":
+        quality = options.pop("quality", "balanced")
+        method = choose_method(mesh.n_faces, quality)
     builder = get_builder(method)
     unknown = set(options) - set(builder.defaults)
     if unknown:
@@ -303,6 +337,7 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
         raise ValueError(f"method {method!r}: unknown option(s) {', '.join(sorted(unknown))} "
                          f"(its options: {known})")
     opts = {**builder.defaults, **options}
+    recorded = dict(opts, auto_quality=quality) if requested == "auto" else opts
     if not (isinstance(leaf_size, (int, np.integer)) and 1 <= leaf_size <= 64):
         raise ValueError(f"leaf_size: expected an integer in [1, 64], got {leaf_size!r}")
     max_leaf_size = max(8, leaf_size) if max_leaf_size is None else max_leaf_size
@@ -313,8 +348,11 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
     cost = CostModel(float(traversal_cost), float(intersection_cost))
     dev = get_device(device)
     if mesh.n_faces == 0:
-        return BVH(mesh, np.zeros(0, NODE_DTYPE), np.zeros(0, np.uint32), 0, method, opts, cost,
-                   policy, device=dev)
+        return BVH(mesh, np.zeros(0, NODE_DTYPE), np.zeros(0, np.uint32), 0, method, recorded,
+                   cost, policy, device=dev)
+    if mesh.n_faces <= policy.leaf_size:      # one leaf: no builder, no kernel launch
+        return BVH(mesh, single_leaf(mesh), np.arange(mesh.n_faces, dtype=np.uint32), 0, method,
+                   recorded, cost, policy, timings={"total": 0.0, "wall": 0.0}, device=dev)
     compile0 = dev.compile_seconds
     timer = Timer()
     wall0 = time.perf_counter()
@@ -326,5 +364,5 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
     timings["total"] = sum(timings.values())
     compile_s = dev.compile_seconds - compile0
     timings["wall"] = wall - compile_s
-    return BVH(mesh, fin.nodes, fin.prim_ids, fin.depth, method, opts, cost, policy, timings,
+    return BVH(mesh, fin.nodes, fin.prim_ids, fin.depth, method, recorded, cost, policy, timings,
                compile_s, dev, (fin.nodes_buf, fin.tris_buf, fin.prims_buf))

@@ -128,8 +128,17 @@ def cmd_demo(args):
     return 0 if bad == 0 else 1
 
 
+# Subcommands with their own parsers: everything after the name is passed through.
+PASS_THROUGH = {"bench": "bench", "stress": "stress"}
+
+
 def main(argv=None):
     from . import methods
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in PASS_THROUGH:
+        import importlib
+        module = importlib.import_module(f".{PASS_THROUGH[argv[0]]}", __package__)
+        return module.main(argv[1:]) or 0
     p = argparse.ArgumentParser(prog="bvhcl", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
     sub.add_parser("devices", help="list OpenCL devices, CPU first")
@@ -148,6 +157,8 @@ def main(argv=None):
     t.add_argument("--rays", choices=["camera", "random"], default="camera")
     t.add_argument("--n", type=int, default=262_144)
     t.add_argument("--device", default=None)
+    sub.add_parser("bench", help="benchmark suite (python -m bvhcl bench --help)")
+    sub.add_parser("stress", help="stress suite table (python -m bvhcl stress --help)")
     dm = sub.add_parser("demo", help="build + trace the bundled scene with every method")
     dm.add_argument("mesh", nargs="?", default="default")
     args, rest = p.parse_known_args(argv)

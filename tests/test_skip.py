@@ -1,0 +1,111 @@
+"""Work a scene or a request does not need is skipped: tiny scenes, auto's choice,
+specialised query kernels, any-hit early exit, scene analysis."""
+import numpy as np
+import pytest
+
+import bvhcl
+from bvhcl import device, rays, scenes, traverse
+from bvhcl.builders import auto
+
+from helpers import check_build
+
+
+@pytest.fixture
+def launches(monkeypatch):
+    calls = []
+    orig = device.Device.run
+
+    def counting(self, kernel, n, *args, **kw):
+        calls.append(kernel.function_name)
+        return orig(self, kernel, n, *args, **kw)
+    monkeypatch.setattr(device.Device, "run", counting)
+    return calls
+
+
+@pytest.mark.parametrize("n", [1, 2, 4])
+def test_tiny_scene_is_one_leaf_without_launches(launches, n):
+    mesh = bvhcl.Mesh.from_triangles(scenes.icosphere(1).triangles()[:n])
+    bvh = bvhcl.build(mesh, leaf_size=4)
+    assert launches == [], launches
+    assert len(bvh.nodes) == 1 and bvh.nodes["count"][0] == n and bvh.depth == 0
+    check_build(bvh, mesh, n_random=500, camera=16)
+
+
+def test_five_triangles_do_launch(launches):
+    bvhcl.build(bvhcl.Mesh.from_triangles(scenes.icosphere(1).triangles()[:5]), leaf_size=4)
+    assert launches
+
+
+@pytest.mark.parametrize("quality", auto.QUALITIES)
+@pytest.mark.parametrize("n_sub", [1, 3, 5])
+def test_auto_follows_table(quality, n_sub):
+    mesh = scenes.icosphere(n_sub)
+    bvh = bvhcl.build(mesh, method="auto", quality=quality)
+    assert bvh.method == auto.choose(mesh.n_faces, quality)
+    assert bvh.method != "ploc"          # dominated on the measured curves
+    assert bvh.options["auto_quality"] == quality
+    check_build(bvh, mesh, n_random=500, camera=16)
+
+
+def test_auto_table_bounds():
+    assert auto.choose(10, "fast") == "binned_sah"
+    assert auto.choose(10 ** 6, "fast") == "lbvh"
+    assert auto.choose(10 ** 6, "balanced") == "binned_sah"
+    assert auto.choose(1000, "high") == "sweep_sah"
+    assert auto.choose(10 ** 7, "high") == "binned_sah"
+    with pytest.raises(ValueError, match="quality: expected one of fast, balanced, high"):
+        bvhcl.build(scenes.icosphere(1), method="auto", quality="best")
+
+
+def test_uv_and_steps_are_compile_time_options():
+    mesh = scenes.icosphere(2)
+    bvh = bvhcl.build(mesh)
+    o, d = rays.camera_rays(mesh, 16, 16)
+    bvh.intersect(o, d, uv=False)
+    bvh.intersect(o, d)
+    bvh.intersect(o, d, return_steps=True)
+    variants = {tuple(sorted(dict(k[1]))) for k in bvh._device._programs if k[0] == "traverse.cl"}
+    assert ("STACK_SIZE",) in variants                       # no u/v, no counters
+    assert ("STACK_SIZE", "WANT_UV") in variants
+    assert ("COUNT_STEPS", "STACK_SIZE", "WANT_UV") in variants
+
+
+def test_any_hit_stops_at_first_hit():
+    mesh = scenes.icosphere(4)
+    bvh = bvhcl.build(mesh)
+    o, d = rays.random_rays(mesh, 2000, seed=2)
+    dev, (nb, tb, pb) = bvh._device_buffers()
+    _, hit, _, _, any_steps = traverse.trace(dev, nb, len(bvh.nodes), tb, pb, bvh.depth, o, d,
+                                             0.0, np.inf, any_hit=True, count_steps=True)
+    closest = bvh.intersect(o, d, return_steps=True)
+    assert (hit.astype(bool) == (closest.prim >= 0)).all()
+    # rays from inside the sphere hit it twice or more in closest-hit terms; any-hit
+    # tests no more triangles than closest-hit and far fewer in total
+    assert (any_steps[:, 1] <= closest.steps[:, 1]).all()
+    assert any_steps[:, 1].sum() < closest.steps[:, 1].sum()
+
+
+def test_analyze():
+    a = bvhcl.analyze(scenes.grid(8, 8))
+    assert a["prims"] == 128 and a["flat_axes"] == [2] and not a["coincident"]
+    assert a["extent"][2] == 0.0 and a["degenerate"] == 0
+    b = bvhcl.analyze(scenes.identical(50))
+    assert b["coincident"] and b["flat_axes"] == [0, 1, 2]
+    v = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0]], np.float32)
+    c = bvhcl.analyze(bvhcl.Mesh(v, [[0, 1, 2], [0, 0, 3], [0, 1, 3]]))
+    assert c["degenerate"] == 2
+    assert bvhcl.analyze(bvhcl.Mesh(np.zeros((0, 3)), np.zeros((0, 3), int)))["prims"] == 0
+
+
+def test_refit_skips_empty_change_and_identical_frame(launches):
+    mesh = scenes.icosphere(3)
+    bvh = bvhcl.build(mesh)
+    moved = mesh.vertices * 1.01
+    bvh.refit(moved)
+    before = bvh.nodes.tobytes()
+    launches.clear()
+    bvh.refit(moved.copy())                   # identical frame
+    bvh.refit(mesh.vertices * 2, changed=[])  # caller says nothing moved
+    assert launches == [] and bvh.nodes.tobytes() == before
+    bvh.refit(mesh.vertices)
+    assert launches                           # a real change does launch
