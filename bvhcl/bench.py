@@ -94,9 +94,11 @@ def catalogue() -> dict:
     return cat
 
 
-def select_scenes(spec: str, cat: dict) -> list[str]:
+def select_scenes(spec: str, cat: dict, strict: bool = True) -> list[str]:
     """Comma list of scene names, fnmatch patterns, files, or the groups `meshes`,
-    `procedural`, `all`. Ordered by estimated size (smallest first)."""
+    `procedural`, `all`. Ordered by estimated size (smallest first). strict=False (the
+    presets) skips names that are not there, such as shared meshes on a machine
+    without them, instead of failing."""
     out = []
     for tok in [t.strip() for t in spec.split(",") if t.strip()]:
         if tok == "all":
@@ -112,6 +114,9 @@ def select_scenes(spec: str, cat: dict) -> list[str]:
         else:
             names = [n for n in cat if fnmatch.fnmatch(n, tok)]
             if not names and tok not in cat:
+                if not strict:
+                    print(f"bvhcl bench: scene {tok!r} not available, skipped", file=sys.stderr)
+                    continue
                 raise ValueError(f"--scenes: {tok!r} matches no scene (have: {', '.join(cat)})")
         out += [n for n in names if n not in out]
     return sorted(out, key=lambda n: cat[n]["est"])
@@ -840,9 +845,10 @@ def main(argv=None) -> int:
     layouts = _layouts(args.layouts or preset["layouts"])
     cat = catalogue()
     try:
-        scenes = select_scenes(args.scenes or preset["scenes"], cat)
+        scenes = select_scenes(args.scenes or preset["scenes"], cat, strict=bool(args.scenes))
         sec_spec = args.secondary_scenes or (args.scenes if args.scenes else preset["secondary_scenes"])
-        secondary = scenes if sec_spec == "same" else select_scenes(sec_spec, cat)
+        secondary = scenes if sec_spec == "same" else select_scenes(
+            sec_spec, cat, strict=bool(args.secondary_scenes))
         secondary = [s for s in secondary if s in cat]
         threads = ([int(t) for t in args.threads.split(",")] if args.threads
                    else sorted({1, os.cpu_count() or 1}))
