@@ -4,6 +4,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+import pyopencl as cl
 
 from .device import Device
 
@@ -110,23 +111,18 @@ def trace(dev: Device, nodes_buf, n_nodes: int, tris_buf, prims_buf, depth: int,
     ob, db = dev.to_device(o), dev.to_device(d)
     tmin_b = dev.to_device(tmin_a) if tmin_a is not None else None
     tmax_b = dev.to_device(tmax_a) if tmax_a is not None else None
-    t_b = dev.empty(4 * n) if not any_hit else None
-    p_b = dev.empty(4 * n)
-    u_b = dev.empty(4 * n) if "WANT_UV" in defines else None
-    v_b = dev.empty(4 * n) if "WANT_UV" in defines else None
+    out_b = dev.empty(16 * n)
     s_b = dev.empty(8 * n) if count_steps else None
-    err = dev.zeros(4)
     dev.run(k, n, nodes_buf, n_nodes, tris_buf, prims_buf, ob, db, n, tmin_b, tmax_b,
-            float(tmin_s), float(tmax_s), t_b, p_b, u_b, v_b, s_b, err, local=LOCAL_SIZE)
-    import pyopencl as cl
-    cl.enqueue_copy(dev.queue, out_prim, p_b)
-    if t_b is not None:
-        cl.enqueue_copy(dev.queue, out_t, t_b)
-    if u_b is not None:
-        cl.enqueue_copy(dev.queue, out_u, u_b)
-        cl.enqueue_copy(dev.queue, out_v, v_b)
-    if s_b is not None:
+            float(tmin_s), float(tmax_s), out_b, s_b, local=LOCAL_SIZE)
+    packed = np.empty((n, 4), np.float32)
+    cl.enqueue_copy(dev.queue, packed, out_b, is_blocking=not count_steps)
+    if count_steps:
         cl.enqueue_copy(dev.queue, steps, s_b)
-    if dev.read_scalar(err):
+    out_prim = np.ascontiguousarray(packed[:, 1]).view(np.int32)
+    if (out_prim == -2).any():
         raise RuntimeError("traversal stack overflow: the tree is deeper than its recorded depth")
+    out_t = np.ascontiguousarray(packed[:, 0])
+    out_u = np.ascontiguousarray(packed[:, 2])
+    out_v = np.ascontiguousarray(packed[:, 3])
     return out_t, out_prim, out_u, out_v, steps

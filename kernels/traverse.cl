@@ -1,6 +1,9 @@
 /* Binary BVH traversal, one ray per work-item: closest hit, or any hit with ANY_HIT.
  * Options: WANT_UV (barycentrics), COUNT_STEPS (nodes visited, triangles tested per
- * ray), STACK_SIZE (>= tree depth; overflow sets error[0] instead of losing hits). */
+ * ray), STACK_SIZE (>= tree depth). Results are one float4 per ray, (t, prim as int
+ * bits, u, v), so the host reads them back with one command (each costs ~90 us on
+ * PoCL); any hit stores 1 or 0 as prim. A stack overflow stores prim = -2 rather than
+ * lose hits silently. */
 #pragma OPENCL FP_CONTRACT OFF  /* watertightness needs the exact same rounding on both
                                    sides of an edge: no fused multiply-adds */
 #include "bvh.h"
@@ -14,8 +17,7 @@ kernel void trace(global const float4 *nodes4, uint n_nodes, global const float 
                   global const uint *prim_ids, global const float *origins,
                   global const float *directions, uint n_rays, global const float *tmin_arr,
                   global const float *tmax_arr, float tmin_s, float tmax_s,
-                  global float *out_t, global int *out_prim, global float *out_u,
-                  global float *out_v, global uint *out_steps, global uint *error)
+                  global float4 *out, global uint *out_steps)
 {
     uint i = get_global_id(0);
     if (i >= n_rays) return;
@@ -31,6 +33,7 @@ kernel void trace(global const float4 *nodes4, uint n_nodes, global const float 
     float stack_t[STACK_SIZE];
     uint sp = 0;
     float tn;
+    bool overflow = false;
     bool zero_dir = d.x == 0.0f && d.y == 0.0f && d.z == 0.0f;
     bool active = !zero_dir && n_nodes > 0 && box_hit(nodes4, 0, &ray, tmin, best, &tn);
     uint node = 0;
@@ -46,7 +49,7 @@ kernel void trace(global const float4 *nodes4, uint n_nodes, global const float 
                 uint near_node = first, far_node = first + 1;
                 float far_t = tr;
                 if (tr < tl) { near_node = first + 1; far_node = first; far_t = tl; }
-                if (sp == STACK_SIZE) { error[0] = 1; break; }
+                if (sp == STACK_SIZE) { overflow = true; break; }
                 stack_node[sp] = far_node;
                 stack_t[sp] = far_t;
                 sp++;
@@ -76,15 +79,15 @@ kernel void trace(global const float4 *nodes4, uint n_nodes, global const float 
         }
     }
 #ifdef ANY_HIT
-    out_prim[i] = best_k >= 0 ? 1 : 0;
+    int prim = best_k >= 0 ? 1 : 0;
 #else
-    out_t[i] = best_k >= 0 ? best : INFINITY;
-    out_prim[i] = best_k >= 0 ? (int)prim_ids[best_k] : -1;
-#ifdef WANT_UV
-    out_u[i] = bu;
-    out_v[i] = bv;
+    int prim = best_k >= 0 ? (int)prim_ids[best_k] : -1;
 #endif
+#ifndef WANT_UV
+    bu = 0.0f;
+    bv = 0.0f;
 #endif
+    out[i] = (float4)(best_k >= 0 ? best : INFINITY, as_float(overflow ? -2 : prim), bu, bv);
 #ifdef COUNT_STEPS
     out_steps[2 * i] = steps_nodes;
     out_steps[2 * i + 1] = steps_tris;
