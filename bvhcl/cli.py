@@ -107,22 +107,28 @@ def cmd_demo(args):
     want_c, t_ec = _time_trace(ref.intersect, *cam)
     want_r, t_er = _time_trace(ref.intersect, *rnd)
     print(f"{name}: {mesh.n_faces} triangles; camera {len(cam[0])} rays, random {len(rnd[0])} rays")
-    hdr = f"{'method':12s} {'build ms':>9s} {'SAH':>7s} {'depth':>5s} {'cam Mr/s':>9s} {'rnd Mr/s':>9s} {'mismatch':>9s}"
+    hdr = (f"{'method':12s} {'build ms':>9s} {'SAH':>7s} {'depth':>5s} {'cam Mr/s':>9s} "
+           f"{'rnd Mr/s':>9s} {'BVH8 cam':>9s} {'BVH8 rnd':>9s} {'mismatch':>9s}")
     print(hdr)
     print("-" * len(hdr))
     print(f"{'embreex':12s} {emb_build * 1e3:9.1f} {'':>7s} {'':>5s} {len(cam[0]) / t_ec / 1e6:9.2f} "
-          f"{len(rnd[0]) / t_er / 1e6:9.2f} {'(truth)':>9s}")
+          f"{len(rnd[0]) / t_er / 1e6:9.2f} {'':>9s} {'':>9s} {'(truth)':>9s}")
     bad = 0
     for method in methods():
         bvh, wall, _ = _time_build(mesh, method, 3)
         bvh.validate()
         hc, t_c = _time_trace(bvh.intersect, *cam)
         hr, t_r = _time_trace(bvh.intersect, *rnd)
-        mism = compare_hits(hc, want_c)["mismatches"] + compare_hits(hr, want_r)["mismatches"]
+        wide = bvh.collapse(8)
+        wc, t_wc = _time_trace(wide.intersect, *cam)
+        wr, t_wr = _time_trace(wide.intersect, *rnd)
+        mism = sum(compare_hits(h, w)["mismatches"] for h, w in
+                   ((hc, want_c), (hr, want_r), (wc, want_c), (wr, want_r)))
         bad += mism
         st = bvh.stats()
         print(f"{method:12s} {wall * 1e3:9.1f} {st['sah']:7.2f} {st['depth_max']:5d} "
-              f"{len(cam[0]) / t_c / 1e6:9.2f} {len(rnd[0]) / t_r / 1e6:9.2f} {mism:9d}")
+              f"{len(cam[0]) / t_c / 1e6:9.2f} {len(rnd[0]) / t_r / 1e6:9.2f} "
+              f"{len(cam[0]) / t_wc / 1e6:9.2f} {len(rnd[0]) / t_wr / 1e6:9.2f} {mism:9d}")
     print(f"(build: median of 3 after a warm-up, compile excluded; device "
           f"{bvh._device.name}; {time.perf_counter() - t0:.1f} s total)")
     return 0 if bad == 0 else 1

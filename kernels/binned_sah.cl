@@ -22,23 +22,8 @@
  * Costs are unnormalised: split = C_t*A + C_i*(A_L*N_L + A_R*N_R), leaf = C_i*N*A. */
 #include "bvh.h"
 
-/* PoCL 3.0 here compiles fmin/fmax/clamp on vectors to out-of-line calls (seen in the
- * kernel cache's objdump), which made these loops several times slower: plain
- * compares inline to minps/maxps. No NaN reaches them (the mesh check rejects NaN). */
-inline float4 vmin(float4 a, float4 b) { return a < b ? a : b; }
-inline float4 vmax(float4 a, float4 b) { return a > b ? a : b; }
-inline Box bunion(Box a, Box b)
-{
-    Box r;
-    r.lo = vmin(a.lo, b.lo);
-    r.hi = vmax(a.hi, b.hi);
-    return r;
-}
-inline float box_sa(float4 lo, float4 hi)
-{
-    float4 d = vmax(hi - lo, (float4)(0.0f));
-    return 2.0f * (d.x * d.y + d.y * d.z + d.z * d.x);
-}
+/* vmin4/vmax4/box_union/box_area (bvh.h) use plain compares: PoCL compiles the
+ * vector fmin/fmax builtins into out-of-line calls. */
 
 #ifndef BINS
 #define BINS 32
@@ -96,9 +81,9 @@ kernel void bin_tasks(uint ntask, global const uint *t_node, global const uint *
         uint k1 = BINS + bin_of(c.y, cb.lo.y, s.y, BINS);
         uint k2 = 2 * BINS + bin_of(c.z, cb.lo.z, s.z, BINS);
         b.lo.w = 0.0f; b.hi.w = 0.0f;      /* count in hi.w (exact: tasks < 2^24) */
-        bins[k0].lo = vmin(bins[k0].lo, b.lo); bins[k0].hi = vmax(bins[k0].hi, b.hi) + one;
-        bins[k1].lo = vmin(bins[k1].lo, b.lo); bins[k1].hi = vmax(bins[k1].hi, b.hi) + one;
-        bins[k2].lo = vmin(bins[k2].lo, b.lo); bins[k2].hi = vmax(bins[k2].hi, b.hi) + one;
+        bins[k0].lo = vmin4(bins[k0].lo, b.lo); bins[k0].hi = vmax4(bins[k0].hi, b.hi) + one;
+        bins[k1].lo = vmin4(bins[k1].lo, b.lo); bins[k1].hi = vmax4(bins[k1].hi, b.hi) + one;
+        bins[k2].lo = vmin4(bins[k2].lo, b.lo); bins[k2].hi = vmax4(bins[k2].hi, b.hi) + one;
     }
     global Box *out = part_bins + (size_t)t * 3 * BINS;
     global uint *outc = part_cnt + (size_t)t * 3 * BINS;
@@ -130,7 +115,7 @@ kernel void split_large(uint nf, global const uint *f_node, global const uint *f
     for (uint t = t0;; ++t) {
         global const Box *pb = part_bins + (size_t)t * 3 * BINS;
         global const uint *pc = part_cnt + (size_t)t * 3 * BINS;
-        for (uint k = 0; k < 3 * BINS; ++k) { bins[k] = bunion(bins[k], pb[k]); cnt[k] += pc[k]; }
+        for (uint k = 0; k < 3 * BINS; ++k) { bins[k] = box_union(bins[k], pb[k]); cnt[k] += pc[k]; }
         if (t_end[t] >= e) break;
     }
     float best = INFINITY;
@@ -142,16 +127,16 @@ kernel void split_large(uint nf, global const uint *f_node, global const uint *f
         float right_area[BINS];
         Box acc = box_empty();
         for (uint k = BINS - 1; k > 0; --k) {
-            acc.lo = vmin(acc.lo, ab[k].lo); acc.hi = vmax(acc.hi, ab[k].hi);
-            right_area[k] = box_sa(acc.lo, acc.hi);
+            acc.lo = vmin4(acc.lo, ab[k].lo); acc.hi = vmax4(acc.hi, ab[k].hi);
+            right_area[k] = box_area(acc.lo, acc.hi);
         }
         Box left = box_empty();
         uint nl = 0;
         for (uint k = 1; k < BINS; ++k) {
-            left.lo = vmin(left.lo, ab[k - 1].lo); left.hi = vmax(left.hi, ab[k - 1].hi);
+            left.lo = vmin4(left.lo, ab[k - 1].lo); left.hi = vmax4(left.hi, ab[k - 1].hi);
             nl += ac[k - 1];
             if (nl == 0 || nl == m) continue;
-            float c = box_sa(left.lo, left.hi) * (float)nl + right_area[k] * (float)(m - nl);
+            float c = box_area(left.lo, left.hi) * (float)nl + right_area[k] * (float)(m - nl);
             uint imb = 2 * nl > m ? 2 * nl - m : m - 2 * nl;
             if (better(c, imb, best, best_imb)) {
                 best = c; best_imb = imb; axis = a; split = k; n_left = nl;
@@ -205,8 +190,8 @@ kernel void partition_tasks(uint ntask, global const uint *t_node, global const 
         float4 c = centre(b);
         int left = bin_of(axis_of(c, axis), lo, sc, BINS) < split;
         box_out[left ? l : r] = b;
-        if (left) { lcb.lo = vmin(lcb.lo, c); lcb.hi = vmax(lcb.hi, c); }
-        else      { rcb.lo = vmin(rcb.lo, c); rcb.hi = vmax(rcb.hi, c); }
+        if (left) { lcb.lo = vmin4(lcb.lo, c); lcb.hi = vmax4(lcb.hi, c); }
+        else      { rcb.lo = vmin4(rcb.lo, c); rcb.hi = vmax4(rcb.hi, c); }
         l += left;
         r += 1 - left;
     }
@@ -243,7 +228,7 @@ kernel void emit_children(uint nc, global const uint *ch_node, global const uint
         uint pe = ch_end[2 * i + 1];
         cb = box_empty();
         for (uint t = p_task_first[i];; ++t) {
-            cb = bunion(cb, t_cb[2 * t + side]);
+            cb = box_union(cb, t_cb[2 * t + side]);
             if (t_end[t] >= pe) break;
         }
     }
@@ -318,9 +303,9 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
             uint k1 = nb + bin_of(c.y, cb.lo.y, s.y, nb);
             uint k2 = 2 * nb + bin_of(c.z, cb.lo.z, s.z, nb);
             bx.lo.w = 0.0f; bx.hi.w = 0.0f;   /* count in hi.w (exact: m < 2^24) */
-            bins[k0].lo = vmin(bins[k0].lo, bx.lo); bins[k0].hi = vmax(bins[k0].hi, bx.hi) + one;
-            bins[k1].lo = vmin(bins[k1].lo, bx.lo); bins[k1].hi = vmax(bins[k1].hi, bx.hi) + one;
-            bins[k2].lo = vmin(bins[k2].lo, bx.lo); bins[k2].hi = vmax(bins[k2].hi, bx.hi) + one;
+            bins[k0].lo = vmin4(bins[k0].lo, bx.lo); bins[k0].hi = vmax4(bins[k0].hi, bx.hi) + one;
+            bins[k1].lo = vmin4(bins[k1].lo, bx.lo); bins[k1].hi = vmax4(bins[k1].hi, bx.hi) + one;
+            bins[k2].lo = vmin4(bins[k2].lo, bx.lo); bins[k2].hi = vmax4(bins[k2].hi, bx.hi) + one;
         }
         for (uint k = 0; k < 3 * nb; ++k) cnt[k] = (uint)bins[k].hi.w;
         float best = INFINITY, parent_area = 0.0f;
@@ -332,18 +317,18 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
             float right_area[BINS];
             Box acc = box_empty();
             for (uint k = nb - 1; k > 0; --k) {
-                acc = bunion(acc, ab[k]);
-                right_area[k] = box_sa(acc.lo, acc.hi);
+                acc = box_union(acc, ab[k]);
+                right_area[k] = box_area(acc.lo, acc.hi);
             }
-            acc = bunion(acc, ab[0]);
-            parent_area = box_sa(acc.lo, acc.hi);
+            acc = box_union(acc, ab[0]);
+            parent_area = box_area(acc.lo, acc.hi);
             Box left = box_empty();
             uint nl = 0;
             for (uint k = 1; k < nb; ++k) {
-                left = bunion(left, ab[k - 1]);
+                left = box_union(left, ab[k - 1]);
                 nl += ac[k - 1];
                 if (nl == 0 || nl == m) continue;
-                float c = box_sa(left.lo, left.hi) * (float)nl + right_area[k] * (float)(m - nl);
+                float c = box_area(left.lo, left.hi) * (float)nl + right_area[k] * (float)(m - nl);
                 uint imb = 2 * nl > m ? 2 * nl - m : m - 2 * nl;
                 if (better(c, imb, best, best_imb)) { best = c; best_imb = imb; axis = a; split = k; }
             }
@@ -364,8 +349,8 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
                 lcb = box_empty(); rcb2 = box_empty();
                 for (uint p = b; p < e; ++p) {
                     float4 c = centre(boxes[p]);
-                    if (p < mid) { lcb.lo = vmin(lcb.lo, c); lcb.hi = vmax(lcb.hi, c); }
-                    else         { rcb2.lo = vmin(rcb2.lo, c); rcb2.hi = vmax(rcb2.hi, c); }
+                    if (p < mid) { lcb.lo = vmin4(lcb.lo, c); lcb.hi = vmax4(lcb.hi, c); }
+                    else         { rcb2.lo = vmin4(rcb2.lo, c); rcb2.hi = vmax4(rcb2.hi, c); }
                 }
             }
         } else {
@@ -377,13 +362,13 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
                 while (l < r) {
                     cl = centre(boxes[l]);
                     if (bin_of(axis_of(cl, axis), lo, sc, nb) >= split) break;
-                    lcb.lo = vmin(lcb.lo, cl); lcb.hi = vmax(lcb.hi, cl);
+                    lcb.lo = vmin4(lcb.lo, cl); lcb.hi = vmax4(lcb.hi, cl);
                     ++l;
                 }
                 while (l < r) {
                     cr = centre(boxes[r - 1]);
                     if (bin_of(axis_of(cr, axis), lo, sc, nb) < split) break;
-                    rcb2.lo = vmin(rcb2.lo, cr); rcb2.hi = vmax(rcb2.hi, cr);
+                    rcb2.lo = vmin4(rcb2.lo, cr); rcb2.hi = vmax4(rcb2.hi, cr);
                     --r;
                 }
                 if (l >= r) break;
@@ -392,8 +377,8 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
                 Box bl = boxes[l];
                 boxes[l] = boxes[r];
                 boxes[r] = bl;
-                lcb.lo = vmin(lcb.lo, cr); lcb.hi = vmax(lcb.hi, cr);
-                rcb2.lo = vmin(rcb2.lo, cl); rcb2.hi = vmax(rcb2.hi, cl);
+                lcb.lo = vmin4(lcb.lo, cr); lcb.hi = vmax4(lcb.hi, cr);
+                rcb2.lo = vmin4(rcb2.lo, cl); rcb2.hi = vmax4(rcb2.hi, cl);
                 ++l;
             }
             mid = l;

@@ -6,23 +6,8 @@
  * and the leaf decision. Costs are unnormalised: C_t*A + C_i*(A_L*N_L + A_R*N_R). */
 #include "bvh.h"
 
-/* PoCL 3.0 here compiles fmin/fmax/clamp on vectors to out-of-line calls (seen in the
- * kernel cache's objdump), which made these loops several times slower: plain
- * compares inline to minps/maxps. No NaN reaches them (the mesh check rejects NaN). */
-inline float4 vmin(float4 a, float4 b) { return a < b ? a : b; }
-inline float4 vmax(float4 a, float4 b) { return a > b ? a : b; }
-inline Box bunion(Box a, Box b)
-{
-    Box r;
-    r.lo = vmin(a.lo, b.lo);
-    r.hi = vmax(a.hi, b.hi);
-    return r;
-}
-inline float box_sa(float4 lo, float4 hi)
-{
-    float4 d = vmax(hi - lo, (float4)(0.0f));
-    return 2.0f * (d.x * d.y + d.y * d.z + d.z * d.x);
-}
+/* vmin4/vmax4/box_union/box_area (bvh.h) use plain compares: PoCL compiles the
+ * vector fmin/fmax builtins into out-of-line calls. */
 
 #define SPLIT_LEAF 3u
 
@@ -49,16 +34,16 @@ kernel void sweep_axis(uint nf, global const uint *f_begin, global const uint *f
         global float *suf = suffix_area + a * n;
         Box acc = box_empty();
         for (uint p = e - 1; p > b; --p) {
-            acc = bunion(acc, boxes[list[p]]);
-            suf[p] = box_sa(acc.lo, acc.hi);
+            acc = box_union(acc, boxes[list[p]]);
+            suf[p] = box_area(acc.lo, acc.hi);
         }
-        acc = bunion(acc, boxes[list[b]]);
-        if (a == 0) node_area[i] = box_sa(acc.lo, acc.hi);
+        acc = box_union(acc, boxes[list[b]]);
+        if (a == 0) node_area[i] = box_area(acc.lo, acc.hi);
         Box left = box_empty();
         uint best_imb = 0xFFFFFFFFu;
         for (uint p = b + 1; p < e; ++p) {
-            left = bunion(left, boxes[list[p - 1]]);
-            float c = box_sa(left.lo, left.hi) * (float)(p - b) + suf[p] * (float)(e - p);
+            left = box_union(left, boxes[list[p - 1]]);
+            float c = box_area(left.lo, left.hi) * (float)(p - b) + suf[p] * (float)(e - p);
             uint imb = 2 * p > b + e ? 2 * p - (b + e) : (b + e) - 2 * p;
             if (better(c, imb, best, best_imb)) { best = c; best_imb = imb; pos = p; }
         }
