@@ -89,24 +89,33 @@ def _as_array(name, x) -> np.ndarray:
         raise ValueError(f"{name}: not a numeric array ({e})") from None
 
 
-def trace(dev: Device, nodes_buf, n_nodes: int, tris_buf, prims_buf, depth: int, origins,
-          directions, tmin, tmax, any_hit=False, want_uv=True, count_steps=False):
-    o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax)
-    n = len(o)
-    defines = {"STACK_SIZE": stack_size(depth)}
+def query_defines(any_hit: bool, want_uv: bool, count_steps: bool, **base) -> dict:
+    """Compile-time options of a trace kernel: only the outputs the query asks for are
+    compiled in (u, v never for any hit)."""
+    defines = dict(base)
     if any_hit:
         defines["ANY_HIT"] = True
     if want_uv and not any_hit:
         defines["WANT_UV"] = True
     if count_steps:
         defines["COUNT_STEPS"] = True
-    out_prim = np.full(n, -1 if not any_hit else 0, np.int32)
-    out_t = np.full(n, np.inf, np.float32)
-    out_u = np.zeros(n, np.float32)
-    out_v = np.zeros(n, np.float32)
-    steps = np.zeros((n, 2), np.uint32) if count_steps else None
+    return defines
+
+
+def miss_results(n: int, any_hit: bool, count_steps: bool):
+    """(t, prim, u, v, steps) for n rays that hit nothing."""
+    return (np.full(n, np.inf, np.float32), np.full(n, 0 if any_hit else -1, np.int32),
+            np.zeros(n, np.float32), np.zeros(n, np.float32),
+            np.zeros((n, 2), np.uint32) if count_steps else None)
+
+
+def trace(dev: Device, nodes_buf, n_nodes: int, tris_buf, prims_buf, depth: int, origins,
+          directions, tmin, tmax, any_hit=False, want_uv=True, count_steps=False):
+    o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax)
+    n = len(o)
+    defines = query_defines(any_hit, want_uv, count_steps, STACK_SIZE=stack_size(depth))
     if n == 0 or n_nodes == 0:
-        return out_t, out_prim, out_u, out_v, steps
+        return miss_results(n, any_hit, count_steps)
     k = dev.kernels("traverse.cl", **defines)["trace"]
     ob, db = dev.to_device(o), dev.to_device(d)
     tmin_b = dev.to_device(tmin_a) if tmin_a is not None else None
@@ -116,6 +125,7 @@ def trace(dev: Device, nodes_buf, n_nodes: int, tris_buf, prims_buf, depth: int,
     dev.run(k, n, nodes_buf, n_nodes, tris_buf, prims_buf, ob, db, n, tmin_b, tmax_b,
             float(tmin_s), float(tmax_s), out_b, s_b, local=LOCAL_SIZE)
     packed = np.empty((n, 4), np.float32)
+    steps = np.zeros((n, 2), np.uint32) if count_steps else None
     cl.enqueue_copy(dev.queue, packed, out_b, is_blocking=not count_steps)
     if count_steps:
         cl.enqueue_copy(dev.queue, steps, s_b)

@@ -23,7 +23,7 @@ from .cost import CostModel, box_areas
 from .device import Timer, get_device
 from .mesh import Mesh
 from .prims import exclusive_scan
-from .traverse import Hits, check_rays
+from .traverse import Hits, check_rays, miss_results, query_defines
 
 WIDTHS = (4, 8)
 METHODS = ("sah", "greedy")
@@ -447,18 +447,9 @@ def trace_wide(dev, bufs, n_nodes: int, width: int, depth: int, origins, directi
     nodes_buf, tris_buf, prims_buf, tri8_buf = bufs
     o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax)
     n = len(o)
-    defines = {"WIDTH": width, "STACK_SIZE": stack_size(width, depth)}
-    if any_hit:
-        defines["ANY_HIT"] = True
-    if want_uv and not any_hit:
-        defines["WANT_UV"] = True
-    if count_steps:
-        defines["COUNT_STEPS"] = True
-    out_prim = np.full(n, -1 if not any_hit else 0, np.int32)
-    out_t = np.full(n, np.inf, np.float32)
-    out_u = np.zeros(n, np.float32)
-    out_v = np.zeros(n, np.float32)
-    steps = np.zeros((n, 2), np.uint32) if count_steps else None
+    defines = query_defines(any_hit, want_uv, count_steps, WIDTH=width,
+                            STACK_SIZE=stack_size(width, depth))
+    out_t, out_prim, out_u, out_v, steps = miss_results(n, any_hit, count_steps)
     if n == 0 or n_nodes == 0:
         return out_t, out_prim, out_u, out_v, steps
     k = dev.kernels("traverse_wide.cl", **defines)["trace_wide"]
