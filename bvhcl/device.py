@@ -186,8 +186,11 @@ class Device:
         return cl.Buffer(self.context, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 16))
 
     def zeros(self, nbytes: int) -> cl.Buffer:
+        nbytes = max(int(nbytes), 16)
+        if nbytes <= 1 << 16:        # small: filled at creation, no queue command
+            return self.to_device(np.zeros(nbytes // 4 + 1, np.uint32))
         buf = self.empty(nbytes)
-        cl.enqueue_fill_buffer(self.queue, buf, np.uint32(0), 0, max(int(nbytes), 16) // 4 * 4)
+        cl.enqueue_fill_buffer(self.queue, buf, np.uint32(0), 0, nbytes // 4 * 4)
         return buf
 
     def read(self, buf: cl.Buffer, dtype, count: int) -> np.ndarray:

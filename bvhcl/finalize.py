@@ -53,8 +53,10 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
     else:
         nodes, n_nodes, prims, depth = _emit_breadth_first(geom, tree, bu, parent, ks, timer)
     tris = gather_triangles(dev, geom, prims, timer)
-    host_nodes = dev.read(nodes, NODE_DTYPE, n_nodes)
-    host_prims = dev.read(prims, np.uint32, geom.n)
+    host_nodes = np.empty(n_nodes, NODE_DTYPE)
+    host_prims = np.empty(geom.n, np.uint32)
+    cl.enqueue_copy(dev.queue, host_nodes, nodes, is_blocking=False)
+    cl.enqueue_copy(dev.queue, host_prims, prims)        # blocking: waits for both
     return Finalized(host_nodes, host_prims, nodes, prims, tris, depth)
 
 
@@ -72,12 +74,10 @@ def _emit_range(geom, tree, bu, ks, timer):
     flags = dev.empty(4 * n_raw)
     dev.run(ks["inner_flags"], n_raw, bu.meta, n_raw, flags, timer=timer, stage="finalize")
     total = exclusive_scan(dev, flags, n_raw, timer=timer, stage="finalize", read_total=False)
-    depth_buf = dev.empty(4)
-    cl.enqueue_copy(dev.queue, depth_buf, bu.meta, byte_count=4, src_offset=4)   # root's height
-    both = np.empty(2, np.uint32)
-    cl.enqueue_copy(dev.queue, both[:1], total)
-    cl.enqueue_copy(dev.queue, both[1:], depth_buf)
-    n_pairs, depth = int(both[0]), int(both[1]) & 0x7FFFFFFF    # a leaf root has height 0
+    # one read for both numbers: every host sync costs ~90 us on PoCL
+    dev.run(ks["tree_info"], 1, bu.meta, total, local=1, timer=timer, stage="finalize")
+    both = dev.read(total, np.uint32, 2)
+    n_pairs, depth = int(both[0]), int(both[1])
     if depth > MAX_HEIGHT:
         raise RuntimeError(f"tree depth {depth} exceeds {MAX_HEIGHT} (a builder bug)")
     keys = dev.empty(4 * max(1, n_pairs))

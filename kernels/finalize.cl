@@ -102,6 +102,12 @@ kernel void inner_flags(global const uint2 *meta, uint n_raw, global uint *flags
     if (i < n_raw) flags[i] = kept_inner(meta[i]) ? 1u : 0u;
 }
 
+/* info = (kept inner nodes, from the scan; depth = the root's height): one host read. */
+kernel void tree_info(global const uint2 *meta, global uint *info)
+{
+    if (get_global_id(0) == 0) info[1] = meta[0].y & ~IS_LEAF;
+}
+
 /* Compacts the kept inner nodes (scan of inner_flags) with their sort keys: parents of
  * greater height first. */
 kernel void pair_keys(global const uint2 *meta, global const uint *scanned, uint n_raw,

@@ -90,14 +90,14 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
 
     if n > small_max:
         nf = 1
-        for buf, val in zip(f[0], (0, 0, n, 0)):
-            cl.enqueue_copy(dev.queue, buf, np.array([val], np.uint32))
+        for buf, val in zip(f[0], (0, 0, n, 0)):      # non-blocking: a sync costs ~90 us
+            cl.enqueue_copy(dev.queue, buf, np.array([val], np.uint32), is_blocking=False)
         cl.enqueue_copy(dev.queue, f_cb[0], cb_root, byte_count=32)
         ntask = _expand(dev, ks, f[0], 1, tasks, timer, ntask=-(-n // TASK_SIZE))
     else:
         nf = 0
-        for buf, val in zip(sm.bufs, (0, 0, n, 0)):
-            cl.enqueue_copy(dev.queue, buf, np.array([val], np.uint32))
+        for buf, val in zip(sm.bufs, (0, 0, n, 0)):   # non-blocking: a sync costs ~90 us
+            cl.enqueue_copy(dev.queue, buf, np.array([val], np.uint32), is_blocking=False)
         cl.enqueue_copy(dev.queue, sm.cb, cb_root, byte_count=32)
         n_small = 1
 
