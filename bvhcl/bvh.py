@@ -11,7 +11,7 @@ import numpy as np
 from . import traverse
 from .builders import LeafPolicy, get_builder
 from .builders.auto import choose as choose_method
-from .cost import CostModel, box_areas, sah_cost
+from .cost import CostModel, sah_cost
 from .device import Timer, get_device
 from .finalize import NODE_DTYPE, finalize
 from .geometry import upload
@@ -157,41 +157,17 @@ def load(path, device=None):
     """Reads a file written by BVH.save or WideBVH.save (a BVH or a WideBVH); ValueError
     for anything it does not understand."""
     path = pathlib.Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such file") from None
-    except Exception as e:
-        raise ValueError(f"{path}: not a readable bvhcl .npz file ({type(e).__name__}: {e})") from None
-    try:
-        meta = json.loads(str(data["meta"]))
-    except (KeyError, ValueError):
-        raise ValueError(f"{path}: no bvhcl metadata (not written by BVH.save)") from None
-    if not isinstance(meta, dict):
-        raise ValueError(f"{path}: no bvhcl metadata (not written by BVH.save)")
+    data = read_npz(path)
+    meta = read_meta(path, data)
     from . import wide
     if meta.get("format") == wide.FILE_FORMAT:
         return wide.load_wide(path, device, data)
-    if meta.get("format") != FILE_FORMAT:
-        raise ValueError(f"{path}: format {meta.get('format')!r} is not {FILE_FORMAT!r}")
-    if meta.get("version") != FILE_VERSION:
-        raise ValueError(f"{path}: file version {meta.get('version')!r}; this bvhcl reads "
-                         f"version {FILE_VERSION}")
-    for key, dtype in (("nodes", NODE_DTYPE), ("prim_ids", np.uint32)):
-        if key not in data:
-            raise ValueError(f"{path}: missing array {key!r}")
-        if data[key].dtype != dtype or data[key].ndim != 1:
-            raise ValueError(f"{path}: array {key!r} has dtype {data[key].dtype} shape "
-                             f"{data[key].shape}, expected 1-d {np.dtype(dtype)}")
-    if "vertices" not in data or "faces" not in data:
-        raise ValueError(f"{path}: missing the mesh arrays")
+    check_format(path, meta, FILE_FORMAT, FILE_VERSION, "version")
+    check_arrays(path, data, NODE_DTYPE)
     try:
         mesh = Mesh(data["vertices"], data["faces"])
         bvh = BVH(mesh, data["nodes"], data["prim_ids"], int(meta["depth"]), meta["method"],
-                  meta.get("options", {}),
-                  CostModel(meta["traversal_cost"], meta["intersection_cost"]),
-                  LeafPolicy(_meta_int(meta, "leaf_size"), _meta_int(meta, "max_leaf_size")),
+                  meta.get("options", {}), *cost_and_policy(meta),
                   device=get_device(device) if device is not None else None)
         bvh.validate()
         if node_depths(bvh.nodes).max(initial=0) != bvh.depth:
@@ -199,6 +175,52 @@ def load(path, device=None):
     except (InvalidBVH, KeyError, ValueError, TypeError) as e:
         raise ValueError(f"{path}: corrupt bvhcl file: {e}") from None
     return bvh
+
+
+# --- file checks shared with wide.load_wide ---------------------------------------------
+def read_npz(path: pathlib.Path) -> dict:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except Exception as e:
+        raise ValueError(f"{path}: not a readable bvhcl .npz file ({type(e).__name__}: {e})") from None
+
+
+def read_meta(path: pathlib.Path, data: dict) -> dict:
+    try:
+        meta = json.loads(str(data["meta"]))
+    except (KeyError, ValueError):
+        meta = None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: no bvhcl metadata (not written by bvhcl's save)")
+    return meta
+
+
+def check_format(path, meta: dict, fmt: str, version: int, what: str):
+    if meta.get("format") != fmt:
+        raise ValueError(f"{path}: format {meta.get('format')!r} is not {fmt!r}")
+    if meta.get("version") != version:
+        raise ValueError(f"{path}: file version {meta.get('version')!r}; this bvhcl reads "
+                         f"{what} {version}")
+
+
+def check_arrays(path, data: dict, node_dtype):
+    for key, dtype in (("nodes", np.dtype(node_dtype)), ("prim_ids", np.dtype(np.uint32))):
+        if key not in data:
+            raise ValueError(f"{path}: missing array {key!r}")
+        if data[key].dtype != dtype or data[key].ndim != 1:
+            raise ValueError(f"{path}: array {key!r} has dtype {data[key].dtype} shape "
+                             f"{data[key].shape}, expected 1-d {dtype}")
+    if "vertices" not in data or "faces" not in data:
+        raise ValueError(f"{path}: missing the mesh arrays")
+
+
+def cost_and_policy(meta: dict):
+    """(CostModel, LeafPolicy) from saved metadata; bad values raise ValueError."""
+    return (CostModel(meta["traversal_cost"], meta["intersection_cost"]),
+            LeafPolicy(_meta_int(meta, "leaf_size"), _meta_int(meta, "max_leaf_size")))
 
 
 def _meta_int(meta, key) -> int:

@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 
-from .mesh import Mesh, as_mesh
+from .mesh import as_mesh
 from .traverse import Hits, check_rays
 
 EMBREE_MISS_T = 1e37   # embreex reports this tfar on a miss

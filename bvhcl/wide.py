@@ -273,44 +273,22 @@ class WideBVH:
 def load_wide(path, device=None, data=None) -> WideBVH:
     """Reads a file written by WideBVH.save; ValueError for anything it does not
     understand. `data`: the file's arrays when the caller (bvhcl.load) already read them."""
-    from .bvh import InvalidBVH
+    from .bvh import InvalidBVH, check_arrays, check_format, cost_and_policy, read_meta, read_npz
     path = pathlib.Path(path)
     if data is None:
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
-        except FileNotFoundError:
-            raise ValueError(f"{path}: no such file") from None
-        except Exception as e:
-            raise ValueError(f"{path}: not a readable bvhcl .npz file ({type(e).__name__}: {e})") from None
-    try:
-        meta = json.loads(str(data["meta"]))
-    except (KeyError, ValueError):
-        raise ValueError(f"{path}: no bvhcl metadata (not written by WideBVH.save)") from None
-    if meta.get("format") != FILE_FORMAT:
-        raise ValueError(f"{path}: format {meta.get('format')!r} is not {FILE_FORMAT!r}")
-    if meta.get("version") != FILE_VERSION:
-        raise ValueError(f"{path}: file version {meta.get('version')!r}; this bvhcl reads "
-                         f"wide version {FILE_VERSION}")
+        data = read_npz(path)
+    meta = read_meta(path, data)
+    check_format(path, meta, FILE_FORMAT, FILE_VERSION, "wide version")
     try:
         W = int(meta["width"])
         _check_width(W)
     except (KeyError, ValueError, TypeError):
         raise ValueError(f"{path}: bad width {meta.get('width')!r}") from None
-    for key, dtype in (("nodes", wide_dtype(W)), ("prim_ids", np.dtype(np.uint32))):
-        if key not in data:
-            raise ValueError(f"{path}: missing array {key!r}")
-        if data[key].dtype != dtype or data[key].ndim != 1:
-            raise ValueError(f"{path}: array {key!r} has dtype {data[key].dtype} shape "
-                             f"{data[key].shape}, expected 1-d {dtype}")
-    if "vertices" not in data or "faces" not in data:
-        raise ValueError(f"{path}: missing the mesh arrays")
+    check_arrays(path, data, wide_dtype(W))
     try:
         mesh = Mesh(data["vertices"], data["faces"])
         wb = WideBVH(mesh, data["nodes"], data["prim_ids"], W, int(meta["depth"]),
-                     meta["method"], meta.get("source_method", "?"),
-                     CostModel(meta["traversal_cost"], meta["intersection_cost"]),
-                     LeafPolicy(meta["leaf_size"], meta["max_leaf_size"]),
+                     meta["method"], meta.get("source_method", "?"), *cost_and_policy(meta),
                      device=get_device(device) if device is not None else None)
         wb.validate()
         if wide_depths(wb.nodes).max(initial=0) != wb.depth:
