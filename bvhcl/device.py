@@ -48,6 +48,24 @@ def load_source(name: str) -> str:
     return expand((d / name).read_text())
 
 
+def _opencl_c_std(dev: cl.Device) -> str:
+    """The -cl-std kernels build with: CL3.0 where the device's OpenCL C 3.0 has acq_rel
+    atomics at device scope, CL2.0 where it has OpenCL C 2.x (those are core there),
+    else CL1.2. kernels/handoff.h picks its memory-model path from it."""
+    try:
+        versions = {v.version >> 22 for v in                   # cl_version's major
+                    dev.get_info(cl.device_info.OPENCL_C_ALL_VERSIONS)}
+        features = {f.name for f in dev.get_info(cl.device_info.OPENCL_C_FEATURES)}
+    except (cl.Error, AttributeError):               # OpenCL 1.x/2.x device or runtime
+        versions, features = set(), set()
+    if 3 in versions and {"__opencl_c_atomic_order_acq_rel",
+                            "__opencl_c_atomic_scope_device"} <= features:
+        return "CL3.0"
+    if dev.opencl_c_version.startswith("OpenCL C 2."):
+        return "CL2.0"
+    return "CL1.2"
+
+
 def _is_oclgrind(dev: cl.Device) -> bool:
     return "oclgrind" in dev.platform.name.lower()
 
@@ -150,6 +168,7 @@ class Device:
         self.is_oclgrind = _is_oclgrind(cl_device)
         self.is_cpu = bool(cl_device.type & cl.device_type.CPU) and not self.is_oclgrind
         self.has_fp64 = "cl_khr_fp64" in cl_device.extensions
+        self.cl_std = _opencl_c_std(cl_device)
         self.compile_seconds = 0.0
         self._programs: dict = {}
         self.pool = BufferPool(self.context, default_limit(cl_device))
@@ -159,7 +178,7 @@ class Device:
         return f"<bvhcl.Device {self.name}>"
 
     def build_options(self, defines) -> list[str]:
-        opts = ["-cl-std=CL1.2"]
+        opts = [f"-cl-std={self.cl_std}"]
         if self.is_oclgrind:
             # Oclgrind's bundled compiler, optimising, turns traverse_wide.cl's leaf test
             # into code that accepts a lane it rejects (a ray 0.5 off a triangle hit at
@@ -226,6 +245,12 @@ class Device:
         buf = self.empty(nbytes)
         cl.enqueue_fill_buffer(self.queue, buf, np.uint32(0), 0, nbytes // 4 * 4)
         return buf
+
+    def handoff_buffer(self, nbytes: int) -> cl.Buffer:
+        """A buffer that kernels/handoff.h stores into: zeroed under OpenCL C 1.2, where
+        those stores are atomic exchanges (a read-modify-write reads the old contents),
+        else from empty()."""
+        return self.zeros(nbytes) if self.cl_std == "CL1.2" else self.empty(nbytes)
 
     def read(self, buf: cl.Buffer, dtype, count: int) -> np.ndarray:
         out = np.empty(count, dtype=dtype)

@@ -67,8 +67,8 @@ class _BottomUp:
     w lanes, and meta = (range start, height | IS_LEAF)."""
 
     def __init__(self, dev, n_raw):
-        self.box = dev.empty(32 * n_raw)
-        self.meta = dev.empty(8 * n_raw)
+        self.box = dev.handoff_buffer(32 * n_raw)
+        self.meta = dev.handoff_buffer(8 * n_raw)
 
 
 def _emit_range(geom, tree, bu, ks, timer):

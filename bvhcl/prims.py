@@ -12,12 +12,14 @@ SORT_BLOCKS_MAX = 256
 
 
 def exclusive_scan(dev: Device, buf, n: int, out=None, timer: Timer | None = None,
-                   stage: str = "scan", read_total: bool = True):
+                   stage: str = "scan", read_total: bool = True, total=None):
     """Exclusive prefix sum of n uint32 in `buf` into `out` (default: in place).
-    Returns the total (one 4-byte read) or, with read_total=False, its device buffer."""
+    Returns the total (one 4-byte read) or, with read_total=False, its device buffer:
+    `total` when given (written only when n > 0), else a new zeroed one."""
     ks = dev.kernels("prims.cl")
     out = buf if out is None else out
-    total = dev.zeros(4)
+    if total is None:
+        total = dev.zeros(4)
     if n > 0:
         _scan(dev, ks, buf, n, out, total, timer, stage)
     if read_total:
@@ -54,12 +56,16 @@ def radix_sort(dev: Device, keys, values, n: int, key_bits: int = 32, timer: Tim
     hist = dev.empty(4 * 256 * nblocks)
     k2 = dev.empty(key_dtype.itemsize * n)
     v2 = dev.empty(4 * n)
+    # one pooled buffer for the passes' unused scan totals: a new one per pass would be a
+    # buffer created, and released while its scan may still be queued, every pass
+    total = dev.empty(16)
     src_k, src_v, dst_k, dst_v = keys, values, k2, v2
     for shift in range(0, key_bits, 8):
         mask = (1 << min(8, key_bits - shift)) - 1     # bits above key_bits are ignored
         dev.run(ks["radix_histogram"], nblocks, src_k, n, shift, mask, block, nblocks, hist,
                 local=1, timer=timer, stage=stage)
-        exclusive_scan(dev, hist, 256 * nblocks, timer=timer, stage=stage, read_total=False)
+        exclusive_scan(dev, hist, 256 * nblocks, timer=timer, stage=stage, read_total=False,
+                       total=total)
         dev.run(ks["radix_scatter"], nblocks, src_k, src_v, n, shift, mask, block, nblocks,
                 hist, dst_k, dst_v, local=1, timer=timer, stage=stage)
         src_k, src_v, dst_k, dst_v = dst_k, dst_v, src_k, src_v

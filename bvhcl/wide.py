@@ -72,9 +72,9 @@ def collapse(bvh, width: int = 8, method: str = "sah", device=None) -> "WideBVH"
     parent = dev.empty(4 * n)
     dev.run(ks["bin_parents"], n, nb, n, parent, timer=timer, stage=st)
     visits = dev.zeros(4 * n)
-    prim_first, prim_count = dev.empty(4 * n), dev.empty(4 * n)
+    prim_first, prim_count = dev.handoff_buffer(4 * n), dev.handoff_buffer(4 * n)
     dp = method == "sah"
-    cost_t = dev.empty(4 * n * W if dp else 16)
+    cost_t = dev.handoff_buffer(4 * n * W if dp else 16)
     choice = dev.empty(n * W if dp else 16)
     kint = dev.empty(n if dp else 16)
     dev.run(ks["bin_bottom_up"], n, nb, n, parent, visits, prim_first, prim_count, cost_t,

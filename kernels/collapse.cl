@@ -13,6 +13,7 @@
  * choices, or greedy: open the child of largest area until WIDTH), wide_emit writes the
  * nodes with inner children placed by an exclusive scan of per-node inner counts. */
 #include "bvh.h"
+#include "handoff.h"
 
 #ifndef WIDTH
 #define WIDTH 8
@@ -47,17 +48,21 @@ inline void dp_node(global const Node *nodes, uint i, global const uint *prim_co
                     float inv_root_area, float ct, float ci, uint max_leaf)
 {
     float area = node_area(nodes, i) * inv_root_area;
-    uint cnt = prim_count[i];
+    uint cnt = handoff_load_uint(prim_count + i);
     global float *C = cost + (size_t)i * WIDTH;
     global uchar *ch = choice + (size_t)i * WIDTH;
     if (nodes[i].count > 0) {                    /* binary leaf: stays one leaf */
         float leaf = ci * (float)cnt * area;
-        for (uint j = 0; j < WIDTH; ++j) { C[j] = leaf; ch[j] = 0; }
+        for (uint j = 0; j < WIDTH; ++j) { handoff_store_float(C + j, leaf); ch[j] = 0; }
         kint[i] = 1;
         return;
     }
-    global const float *L = cost + (size_t)nodes[i].first * WIDTH;
-    global const float *R = L + WIDTH;
+    global const float *kids = cost + (size_t)nodes[i].first * WIDTH;  /* left, right */
+    float L[WIDTH], R[WIDTH];
+    for (uint j = 0; j < WIDTH; ++j) {
+        L[j] = handoff_load_float(kids + j);
+        R[j] = handoff_load_float(kids + WIDTH + j);
+    }
     float D[WIDTH];
     uchar K[WIDTH];
     for (uint j = 2; j <= WIDTH; ++j) {
@@ -73,28 +78,29 @@ inline void dp_node(global const Node *nodes, uint i, global const uint *prim_co
     float inner = ct * area + D[WIDTH - 1];
     float leaf = cnt <= max_leaf ? ci * (float)cnt * area : INFINITY;
     float prev = fmin(leaf, inner);
-    C[0] = prev;
+    handoff_store_float(C, prev);
     ch[0] = leaf <= inner ? 0 : 1;
     kint[i] = K[WIDTH - 1];
     for (uint j = 2; j <= WIDTH; ++j) {
         if (D[j - 1] < prev) { prev = D[j - 1]; ch[j - 1] = K[j - 1]; }
         else ch[j - 1] = 0;
-        C[j - 1] = prev;
+        handoff_store_float(C + j - 1, prev);
     }
 }
 
 /* One work-item per binary leaf walks towards the root; the second child to arrive at a
- * node (atomic visit counter) completes it, the first stops. */
+ * node (atomic visit counter) completes it, the first stops. prim_first, prim_count and
+ * cost pass between work-items (handoff.h); choice and kint are read by later kernels. */
 kernel void bin_bottom_up(global const Node *nodes, uint n, global const uint *parent,
-                          global volatile uint *visits, global uint *prim_first,
+                          global uint *visits, global uint *prim_first,
                           global uint *prim_count, global float *cost, global uchar *choice,
                           global uchar *kint, float inv_root_area, float ct, float ci,
                           uint max_leaf)
 {
     uint i = get_global_id(0);
     if (i >= n || nodes[i].count == 0) return;
-    prim_first[i] = nodes[i].first;
-    prim_count[i] = nodes[i].count;
+    handoff_store_uint(prim_first + i, nodes[i].first);
+    handoff_store_uint(prim_count + i, nodes[i].count);
 #ifdef SAH_DP
     dp_node(nodes, i, prim_count, cost, choice, kint, inv_root_area, ct, ci, max_leaf);
 #endif
@@ -102,12 +108,12 @@ kernel void bin_bottom_up(global const Node *nodes, uint n, global const uint *p
     for (;;) {
         uint p = parent[cur];
         if (p == INVALID_INDEX) break;
-        mem_fence(CLK_GLOBAL_MEM_FENCE);
-        if (atomic_inc(&visits[p]) == 0) break;
-        mem_fence(CLK_GLOBAL_MEM_FENCE);
+        if (handoff_arrive(&visits[p]) == 0) break;
         uint l = nodes[p].first;
-        prim_first[p] = min(prim_first[l], prim_first[l + 1]);
-        prim_count[p] = prim_count[l] + prim_count[l + 1];
+        handoff_store_uint(prim_first + p, min(handoff_load_uint(prim_first + l),
+                                               handoff_load_uint(prim_first + l + 1)));
+        handoff_store_uint(prim_count + p, handoff_load_uint(prim_count + l) +
+                                           handoff_load_uint(prim_count + l + 1));
 #ifdef SAH_DP
         dp_node(nodes, p, prim_count, cost, choice, kint, inv_root_area, ct, ci, max_leaf);
 #endif

@@ -10,6 +10,7 @@
  * - other trees (PLOC): a top-down breadth-first emit, one launch set per level, that
  *   also lays each leaf's primitives out contiguously. */
 #include "bvh.h"
+#include "handoff.h"
 
 kernel void raw_parents(global const uint2 *raw, uint n_raw, global uint *parent)
 {
@@ -33,6 +34,22 @@ kernel void raw_parents(global const uint2 *raw, uint n_raw, global uint *parent
 inline float pack_count(uint c) { return as_float(c | COUNT_TAG); }
 inline uint unpack_count(float w) { return as_uint(w) & ~COUNT_TAG; }
 
+/* node_box and meta pass between work-items (handoff.h) */
+inline void store_node(global Box *node_box, global uint2 *meta, uint i, Box b, uint2 m)
+{
+    handoff_store_float4(&node_box[i].lo, b.lo);
+    handoff_store_float4(&node_box[i].hi, b.hi);
+    handoff_store_uint2(meta + i, m);
+}
+
+inline Box load_box(global const Box *node_box, uint i)
+{
+    Box b;
+    b.lo = handoff_load_float4(&node_box[i].lo);
+    b.hi = handoff_load_float4(&node_box[i].hi);
+    return b;
+}
+
 /* prim_boxes is indexed by face, or by position in prim_order when boxes_in_order.
  * One work-item per raw leaf walks towards the root; at each inner node the second
  * child to arrive (atomic visit counter) combines both; the first one stops. A node
@@ -42,7 +59,7 @@ inline uint unpack_count(float w) { return as_uint(w) & ~COUNT_TAG; }
 kernel void raw_bottom_up(global const uint2 *raw, uint n_raw, global const uint *prim_order,
                           global const Box *prim_boxes, uint boxes_in_order,
                           global const uint *parent,
-                          global volatile uint *visits, global Box *node_box,
+                          global uint *visits, global Box *node_box,
                           global uint2 *meta, float trav_cost, float isect_cost,
                           uint leaf_size, uint max_leaf_size, uint do_collapse)
 {
@@ -56,30 +73,31 @@ kernel void raw_bottom_up(global const uint2 *raw, uint n_raw, global const uint
         b = box_union(b, prim_boxes[boxes_in_order ? k : prim_order[k]]);
     b.lo.w = isect_cost * (float)r.y * box_area(b.lo, b.hi);
     b.hi.w = pack_count(r.y);
-    node_box[i] = b;
-    meta[i] = (uint2)(first, IS_LEAF);
+    uint2 m = (uint2)(first, IS_LEAF);
+    store_node(node_box, meta, i, b, m);
+    /* (b, m): the node this work-item holds; only its sibling's come from memory */
     uint cur = i;
     for (;;) {
         uint p = parent[cur];
         if (p == INVALID_INDEX) break;
-        mem_fence(CLK_GLOBAL_MEM_FENCE);
-        if (atomic_inc(&visits[p]) == 0) break;
-        mem_fence(CLK_GLOBAL_MEM_FENCE);
+        if (handoff_arrive(&visits[p]) == 0) break;
         uint2 c = raw[p];
-        Box bl = node_box[c.x], br = node_box[c.y];
-        uint2 ml = meta[c.x], mr = meta[c.y];
-        Box pb = box_union(bl, br);
-        uint cnt = unpack_count(bl.hi.w) + unpack_count(br.hi.w);
+        uint sib = c.x == cur ? c.y : c.x;
+        Box bs = load_box(node_box, sib);
+        uint2 ms = handoff_load_uint2(meta + sib);
+        Box pb = box_union(b, bs);
+        uint cnt = unpack_count(b.hi.w) + unpack_count(bs.hi.w);
         float area = box_area(pb.lo, pb.hi);
-        float inner = trav_cost * area + bl.lo.w + br.lo.w;
+        float inner = trav_cost * area + b.lo.w + bs.lo.w;
         float leaf = isect_cost * (float)cnt * area;
-        bool make_leaf = do_collapse && (ml.y & mr.y & IS_LEAF) &&
+        bool make_leaf = do_collapse && (m.y & ms.y & IS_LEAF) &&
                          (cnt <= leaf_size || (cnt <= max_leaf_size && leaf <= inner));
         pb.lo.w = make_leaf ? leaf : inner;
         pb.hi.w = pack_count(cnt);
-        node_box[p] = pb;
-        uint h = max(ml.y & ~IS_LEAF, mr.y & ~IS_LEAF) + 1;
-        meta[p] = (uint2)(min(ml.x, mr.x), make_leaf ? IS_LEAF : h);
+        uint h = max(m.y & ~IS_LEAF, ms.y & ~IS_LEAF) + 1;
+        b = pb;
+        m = (uint2)(min(m.x, ms.x), make_leaf ? IS_LEAF : h);
+        store_node(node_box, meta, p, b, m);
         cur = p;
     }
 }

@@ -83,3 +83,37 @@ def test_pocl_binary_cache_reused_across_processes(tmp_path):
     first = cached()
     assert first, "PoCL wrote no binaries"
     assert cached() == first
+
+
+def test_opencl_c_std_follows_device_atomics():
+    """kernels/handoff.h relies on -cl-std: acq_rel atomics where the device has them."""
+    from bvhcl.device import _opencl_c_std
+    assert bvhcl.get_device().cl_std == "CL3.0"             # PoCL 3.0: acq_rel, device scope
+    for d in bvhcl.devices():
+        if d.is_oclgrind:
+            assert d.cl_std == "CL1.2"
+
+    class Old:                                             # an OpenCL 1.2 runtime's device
+        opencl_c_version = "OpenCL C 1.2 X"
+
+        def get_info(self, what):
+            raise AttributeError(what)
+    assert _opencl_c_std(Old()) == "CL1.2"
+    Old.opencl_c_version = "OpenCL C 2.0 X"
+    assert _opencl_c_std(Old()) == "CL2.0"
+
+
+@pytest.mark.parametrize("method", ["lbvh", "ploc", "binned_sah"])
+def test_handoff_paths_build_the_same_tree(method, monkeypatch):
+    """The OpenCL 1.2 hand-off (atomics on the exchanged data, as Oclgrind runs it) and
+    the acq_rel one give the same binary and wide trees on the same device."""
+    mesh = scenes.icosphere(4)
+    dev = bvhcl.get_device()
+    trees = []
+    for std in ("CL3.0", "CL1.2"):
+        monkeypatch.setattr(dev, "cl_std", std)
+        monkeypatch.setattr(dev, "_programs", {})
+        b = bvhcl.build(mesh, method=method, device=dev)
+        trees.append((b.nodes.tobytes(), b.prim_ids.tobytes(),
+                      b.collapse(8).nodes.tobytes(), b.collapse(4, method="greedy").nodes.tobytes()))
+    assert trees[0] == trees[1]

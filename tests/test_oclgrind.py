@@ -3,11 +3,17 @@
 (OCLGRIND_CHECK_API). Each builder runs in a subprocess (Oclgrind reports on stderr):
 build, validate, closest/any hit, wide layouts, refit.
 
-Uninitialised reads: Oclgrind 19.10's OCLGRIND_UNINITIALIZED plugin segfaults on the
-first vector builtin call (fmin(float4, float4) in prim_bounds; a one-line kernel
-reproduces it), so it cannot run bvhcl's kernels. test_no_uninitialised_reads covers the
-same ground on the default device instead: every device scratch buffer is filled with
-two different garbage patterns and the results must not change.
+Uninitialised reads: Oclgrind 21.10's OCLGRIND_UNINITIALIZED plugin runs bvhcl's
+kernels but reports values that are initialised; one-kernel repros (2026-12-14): memory
+set by clEnqueueFillBuffer, or by clEnqueueCopyBuffer with a dst_offset, reads as
+uninitialised, and an atomic_xchg into memory no one wrote leaves it uninitialised; a
+buffer released while a queued kernel still used it (legal OpenCL) had the same effect
+on later kernels. Once bvhcl avoided the patterns it could (the OpenCL 1.2 hand-off buffers start zeroed,
+radix_sort keeps one scan-total buffer), LBVH and binned SAH builds alone ran clean,
+sweep SAH and midpoint still hit the offset copy of presort, and the full script here
+hundreds of reports. test_no_uninitialised_reads covers the ground on the default
+device instead: every device scratch buffer is filled with two different garbage
+patterns and the results must not change.
 
 Run with `pytest -m oclgrind`; deselect with `-m "not oclgrind"`."""
 import json
@@ -69,18 +75,6 @@ ERROR = re.compile(r"Invalid (read|write)|data race|Uninitiali[sz]ed|runtime err
 # pyopencl asks every device for optional properties Oclgrind does not know; those API
 # errors come from device enumeration, not from bvhcl.
 IGNORED_API = ("clGetDeviceInfo",)
-# Kernels whose reports are understood and filed, with the reason. Keep this short.
-KNOWN = {
-    # finalize.cl raw_bottom_up: the second child to arrive at a node (atomic_inc on
-    # visits) reads the sibling's node_box / node_count / node_cost, which another
-    # work-item wrote with plain stores. mem_fence orders only one work-item's own
-    # accesses, so under the OpenCL 1.2 memory model this is a data race, and Oclgrind
-    # says so. It works on PoCL and GPUs; the formal fix is to write and read those
-    # fields with atomics (atomic_xchg / atomic_or(.., 0) on their uint bits).
-    "raw_bottom_up": "Read-write data race",
-    # collapse.cl bin_bottom_up: the same atomic-counter hand-off, same fix.
-    "bin_bottom_up": "Read-write data race",
-}
 
 
 def oclgrind_device():
@@ -116,9 +110,8 @@ def test_kernels_clean_under_oclgrind(method):
     assert p.returncode == 0, p.stderr[-3000:]
     ran = json.loads(p.stdout.strip().splitlines()[-1])
     assert "binary" in ran
-    found = reports(p.stderr)
-    unexpected = [(what, k) for what, k in found if not (k in KNOWN and KNOWN[k] in what)]
-    assert not unexpected, "\n".join(f"{k}: {what}" for what, k in sorted(set(unexpected)))
+    found = reports(p.stderr)          # any report fails: no kernel has a known exception
+    assert not found, "\n".join(f"{k}: {what}" for what, k in sorted(set(found)))
     failed = [r for r in ran if "FAILED" in r]
     assert not failed, "; ".join(sorted(set(failed)))
 
