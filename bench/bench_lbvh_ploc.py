@@ -1,8 +1,9 @@
 """LBVH and PLOC benchmarks, Embree measured in the same run.
 
 1. LBVH build of icosphere(8) (1.31M triangles) against Embree's build, per stage
-   (bounds upload, morton, sort, hierarchy, finalize = bottom-up bounds + SAH collapse
-   + layout + reorder), for morton_bits 30 and 63.
+   (bounds upload, morton, sort, hierarchy = one bottom-up walk building the hierarchy
+   with its bounds and SAH collapse, finalize = layout + reorder), for morton_bits 30
+   and 63.
 2. For every mesh in ../shared/meshes (or BVHCL_MESHES): SAH of LBVH and PLOC relative
    to the best SAH builder registered (sweep_sah, else binned_sah, else midpoint), build
    times as ratios to Embree's build, and camera-ray Mrays/s of PLOC's tree against

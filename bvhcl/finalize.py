@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import pyopencl as cl
 
-from .builders import LeafPolicy, RawTree
+from .builders import BottomUp, LeafPolicy, RawTree, collapse_rule
 from .cost import CostModel
 from .device import Timer
 from .geometry import Geometry, gather_triangles
@@ -38,16 +38,19 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
              timer: Timer) -> Finalized:
     dev, n_raw = geom.dev, tree.n_raw
     ks = dev.kernels("finalize.cl")
-    parent = dev.empty(4 * n_raw)
-    dev.run(ks["raw_parents"], n_raw, tree.raw, n_raw, parent, timer=timer, stage="finalize")
-    visits = dev.zeros(4 * n_raw)
-    bu = _BottomUp(dev, n_raw)
-    in_order = tree.boxes_in_order is not None
-    dev.run(ks["raw_bottom_up"], n_raw, tree.raw, n_raw, tree.prim_order,
-            tree.boxes_in_order if in_order else geom.boxes, in_order, parent, visits, bu.box, bu.meta,
-            float(cost.traversal_cost), float(cost.intersection_cost),
-            policy.leaf_size, policy.max_leaf_size, bool(tree.sah_collapse),
-            timer=timer, stage="finalize")
+    bu = tree.bottom_up
+    if bu is None:
+        parent = dev.empty(4 * n_raw)
+        dev.run(ks["raw_parents"], n_raw, tree.raw, n_raw, parent, timer=timer, stage="finalize")
+        visits = dev.zeros(4 * n_raw)
+        bu = BottomUp(dev, n_raw)
+        in_order = tree.boxes_in_order is not None
+        dev.run(ks["raw_bottom_up"], n_raw, tree.raw, n_raw, tree.prim_order,
+                tree.boxes_in_order if in_order else geom.boxes, in_order, parent, visits,
+                bu.box, bu.meta, *collapse_rule(policy, cost, tree.sah_collapse),
+                timer=timer, stage="finalize")
+    elif not tree.contiguous:
+        raise ValueError("a builder's own bottom-up results need a range tree")
     if tree.contiguous:
         nodes, n_nodes, prims, depth = _emit_range(geom, tree, bu, ks, timer)
     else:
@@ -60,15 +63,6 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
     cl.enqueue_copy(dev.queue, host_prims, prims)
     pending.wait()
     return Finalized(host_nodes, host_prims, nodes, prims, tris, depth)
-
-
-class _BottomUp:
-    """Per raw node results of raw_bottom_up: boxes carrying SAH cost and count in their
-    w lanes, and meta = (range start, height | IS_LEAF)."""
-
-    def __init__(self, dev, n_raw):
-        self.box = dev.handoff_buffer(32 * n_raw)
-        self.meta = dev.handoff_buffer(8 * n_raw)
 
 
 def _emit_range(geom, tree, bu, ks, timer):

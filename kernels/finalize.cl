@@ -10,7 +10,7 @@
  * - other trees (PLOC): a top-down breadth-first emit, one launch set per level, that
  *   also lays each leaf's primitives out contiguously. */
 #include "bvh.h"
-#include "handoff.h"
+#include "bottom_up.h"
 
 kernel void raw_parents(global const uint2 *raw, uint n_raw, global uint *parent)
 {
@@ -24,38 +24,10 @@ kernel void raw_parents(global const uint2 *raw, uint n_raw, global uint *parent
     }
 }
 
-/* Per raw node, packed so a child costs two cache-line reads: node_box[x] with the SAH
- * cost in lo.w and the primitive count in hi.w (uint bits | COUNT_TAG, so the lane is
- * never a denormal: those make PoCL's vector code several times slower); meta[x] =
- * (range start, or for kept inner nodes after pair_slots their pair index;
- * height | IS_LEAF). */
-#define IS_LEAF 0x80000000u
-#define COUNT_TAG 0x40000000u
-inline float pack_count(uint c) { return as_float(c | COUNT_TAG); }
-inline uint unpack_count(float w) { return as_uint(w) & ~COUNT_TAG; }
-
-/* node_box and meta pass between work-items (handoff.h) */
-inline void store_node(global Box *node_box, global uint2 *meta, uint i, Box b, uint2 m)
-{
-    handoff_store_float4(&node_box[i].lo, b.lo);
-    handoff_store_float4(&node_box[i].hi, b.hi);
-    handoff_store_uint2(meta + i, m);
-}
-
-inline Box load_box(global const Box *node_box, uint i)
-{
-    Box b;
-    b.lo = handoff_load_float4(&node_box[i].lo);
-    b.hi = handoff_load_float4(&node_box[i].hi);
-    return b;
-}
-
 /* prim_boxes is indexed by face, or by position in prim_order when boxes_in_order.
  * One work-item per raw leaf walks towards the root; at each inner node the second
- * child to arrive (atomic visit counter) combines both; the first one stops. A node
- * collapses into a leaf only when both children are leaves (so a kept inner node is
- * never swallowed later) and it has at most leaf_size primitives, or at most
- * max_leaf_size and the SAH says a leaf is no dearer. */
+ * child to arrive (atomic visit counter) combines both (bottom_up.h, with its leaf
+ * collapse rule); the first one stops. */
 kernel void raw_bottom_up(global const uint2 *raw, uint n_raw, global const uint *prim_order,
                           global const Box *prim_boxes, uint boxes_in_order,
                           global const uint *parent,
@@ -63,6 +35,7 @@ kernel void raw_bottom_up(global const uint2 *raw, uint n_raw, global const uint
                           global uint2 *meta, float trav_cost, float isect_cost,
                           uint leaf_size, uint max_leaf_size, uint do_collapse)
 {
+    CollapseRule cm = {trav_cost, isect_cost, leaf_size, max_leaf_size, do_collapse};
     uint i = get_global_id(0);
     if (i >= n_raw) return;
     uint2 r = raw[i];
@@ -71,32 +44,16 @@ kernel void raw_bottom_up(global const uint2 *raw, uint n_raw, global const uint
     Box b = box_empty();
     for (uint k = first; k < first + r.y; ++k)
         b = box_union(b, prim_boxes[boxes_in_order ? k : prim_order[k]]);
-    b.lo.w = isect_cost * (float)r.y * box_area(b.lo, b.hi);
-    b.hi.w = pack_count(r.y);
-    uint2 m = (uint2)(first, IS_LEAF);
+    uint2 m;
+    leaf_node(&b, &m, first, r.y, isect_cost);
     store_node(node_box, meta, i, b, m);
-    /* (b, m): the node this work-item holds; only its sibling's come from memory */
     uint cur = i;
     for (;;) {
         uint p = parent[cur];
         if (p == INVALID_INDEX) break;
         if (handoff_arrive(&visits[p]) == 0) break;
         uint2 c = raw[p];
-        uint sib = c.x == cur ? c.y : c.x;
-        Box bs = load_box(node_box, sib);
-        uint2 ms = handoff_load_uint2(meta + sib);
-        Box pb = box_union(b, bs);
-        uint cnt = unpack_count(b.hi.w) + unpack_count(bs.hi.w);
-        float area = box_area(pb.lo, pb.hi);
-        float inner = trav_cost * area + b.lo.w + bs.lo.w;
-        float leaf = isect_cost * (float)cnt * area;
-        bool make_leaf = do_collapse && (m.y & ms.y & IS_LEAF) &&
-                         (cnt <= leaf_size || (cnt <= max_leaf_size && leaf <= inner));
-        pb.lo.w = make_leaf ? leaf : inner;
-        pb.hi.w = pack_count(cnt);
-        uint h = max(m.y & ~IS_LEAF, ms.y & ~IS_LEAF) + 1;
-        b = pb;
-        m = (uint2)(min(m.x, ms.x), make_leaf ? IS_LEAF : h);
+        combine_sibling(node_box, meta, c.x == cur ? c.y : c.x, c.x == cur, &b, &m, cm);
         store_node(node_box, meta, p, b, m);
         cur = p;
     }

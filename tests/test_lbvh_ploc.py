@@ -208,3 +208,49 @@ def test_ploc_matches_numpy_reference(device, radius):
                                boxes["hi"][order, :3].astype(np.float64), radius)
     got = bvhcl.build(mesh, method="ploc", radius=radius, leaf_size=1, max_leaf_size=1)
     assert got.stats()["sah"] == pytest.approx(want, rel=1e-6)
+
+
+@pytest.mark.parametrize("bits", [30, 63])
+@pytest.mark.parametrize("case", ["random", "all_equal", "runs", "n1", "n2", "n3", "n1000"])
+def test_apetrei_walk_equals_karras_and_finalize(bits, case, monkeypatch):
+    """lbvh_apetrei (the builder's: hierarchy, bounds and SAH collapse in one bottom-up
+    walk) writes, bit for bit, the raw tree of lbvh_karras (top-down) and the node
+    boxes / meta finalize's raw_bottom_up computes over it; also with duplicate codes,
+    on both hand-off paths."""
+    rng = np.random.default_rng(5)
+    dtype = np.uint64 if bits > 32 else np.uint32
+    n = {"n1": 1, "n2": 2, "n3": 3, "n1000": 1000}.get(case, 20_000)
+    if case == "all_equal":
+        codes = np.full(n, 12345, dtype)
+    elif case == "runs":                       # long runs of equal codes among others
+        codes = np.sort(rng.integers(0, 40, n).astype(dtype) << dtype(bits - 6))
+    else:
+        codes = np.sort(rng.integers(0, 2**bits, n, dtype=np.uint64).astype(dtype))
+    boxes = np.zeros((n, 2, 4), np.float32)
+    boxes[:, 0, :3] = rng.random((n, 3), np.float32)
+    boxes[:, 1, :3] = boxes[:, 0, :3] + rng.random((n, 3), np.float32) * 0.1
+    rule = (1.0, 1.0, 1, 8, True)              # traversal, intersection cost, leaf sizes
+    dev = bvhcl.get_device()
+    n_raw = 2 * n - 1
+    for std in ("CL3.0", "CL1.2"):
+        monkeypatch.setattr(dev, "cl_std", std)
+        monkeypatch.setattr(dev, "_programs", {})
+        ks, fin = dev.kernels("lbvh.cl", MORTON_BITS=bits), dev.kernels("finalize.cl")
+        cb, bb = dev.to_device(codes), dev.to_device(boxes)
+        out = {}
+        for how in ("karras", "apetrei"):
+            raw = dev.empty(8 * n_raw)
+            box, meta = dev.handoff_buffer(32 * n_raw), dev.handoff_buffer(8 * n_raw)
+            if how == "karras":
+                parent = dev.empty(4 * n_raw)
+                dev.run(ks["lbvh_karras"], n, cb, n, raw)
+                dev.run(fin["raw_parents"], n_raw, raw, n_raw, parent)
+                dev.run(fin["raw_bottom_up"], n_raw, raw, n_raw, None, bb, 1, parent,
+                        dev.zeros(4 * n_raw), box, meta, *rule)
+            else:
+                dev.run(ks["lbvh_apetrei"], n, cb, n, bb, dev.handoff_buffer(8 * n),
+                        dev.zeros(4 * n), raw, box, meta, *rule)
+            out[how] = [dev.read(raw, np.uint32, 2 * n_raw), dev.read(box, np.uint32, 8 * n_raw),
+                        dev.read(meta, np.uint32, 2 * n_raw)]
+        for name, want, got in zip(("raw", "node_box", "meta"), out["karras"], out["apetrei"]):
+            assert (got == want).all(), (std, name, int(np.flatnonzero(got != want)[0]))

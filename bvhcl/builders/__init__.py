@@ -23,7 +23,25 @@ class RawTree:
     sah_collapse: bool       # finalize collapses subtrees into leaves where the SAH says so
     contiguous: bool = True  # every subtree covers a contiguous range of prim_order
     boxes_in_order: object = None   # optional Box[n] in prim_order order: finalize streams it
+    bottom_up: object = None        # BottomUp, when the builder's own walk computed it
     stages: tuple = ()       # stage names this builder reports, in order, for display
+
+
+class BottomUp:
+    """Per raw node results of the bottom-up pass (kernels/bottom_up.h): boxes carrying
+    SAH cost and count in their w lanes, and meta = (range start, height | IS_LEAF).
+    finalize's raw_bottom_up computes them, or a builder whose hierarchy is built
+    bottom-up anyway (LBVH) in the same walk."""
+
+    def __init__(self, dev, n_raw):
+        self.box = dev.handoff_buffer(32 * n_raw)
+        self.meta = dev.handoff_buffer(8 * n_raw)
+
+
+def collapse_rule(policy, cost, sah_collapse: bool) -> tuple:
+    """kernels/bottom_up.h CollapseRule's fields, as kernel arguments."""
+    return (float(cost.traversal_cost), float(cost.intersection_cost), policy.leaf_size,
+            policy.max_leaf_size, bool(sah_collapse))
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,12 @@
 """method="lbvh": linear BVH (Karras 2012). Morton codes of the centroids
 (bvhcl.geometry.morton_codes), a device radix sort of (code, primitive) pairs, then
-every inner node's range and split found in parallel from the sorted codes
-(kernels/lbvh.cl). Single-primitive leaves; the shared finalize computes the bounds
-bottom-up and collapses subtrees into leaves where the SAH says so.
+the binary radix tree of the sorted codes and finalize's bottom-up pass (bounds, counts,
+SAH cost, leaf collapse) in one walk from the leaves (Apetrei 2014, kernels/lbvh.cl
+lbvh_apetrei); finalize then only lays the tree out. On icosphere(8) the walk takes
+~26 ms where Karras's top-down search (lbvh_karras, 32 ms; it builds the same tree bit
+for bit and is the tests' reference) plus finalize's parent links and bottom-up pass
+took ~59 ms. Stage "hierarchy" is that walk and the gather of the primitive boxes into
+Morton order.
 
 Options: morton_bits (30): 30 (10 bits per axis, uint keys, 4 sort passes) or 63 (21
 per axis, ulong keys, 8 passes). Measured (bench/bench_lbvh_ploc.py): the same SAH on
@@ -15,7 +19,7 @@ import numpy as np
 
 from ..geometry import MORTON_BITS, gather_boxes, morton_codes
 from ..prims import radix_sort
-from . import RawTree, register
+from . import BottomUp, RawTree, collapse_rule, register
 
 
 def sorted_morton(geom, bits: int, timer):
@@ -32,8 +36,11 @@ def build_lbvh(geom, policy, cost, timer, morton_bits=30):
     dev, n = geom.dev, geom.n
     codes, order = sorted_morton(geom, morton_bits, timer)
     ks = dev.kernels("lbvh.cl", MORTON_BITS=morton_bits)
-    raw = dev.empty(8 * (2 * n - 1))
-    dev.run(ks["lbvh_karras"], n, codes, n, raw, timer=timer, stage="hierarchy")
+    n_raw = 2 * n - 1
     boxes = gather_boxes(dev, geom, order, timer, stage="hierarchy")
-    return RawTree(raw, 2 * n - 1, order, sah_collapse=True, boxes_in_order=boxes,
+    raw, bu = dev.empty(8 * n_raw), BottomUp(dev, n_raw)
+    ends, visits = dev.handoff_buffer(8 * n), dev.zeros(4 * n)
+    dev.run(ks["lbvh_apetrei"], n, codes, n, boxes, ends, visits, raw, bu.box, bu.meta,
+            *collapse_rule(policy, cost, True), timer=timer, stage="hierarchy")
+    return RawTree(raw, n_raw, order, sah_collapse=True, bottom_up=bu,
                    stages=("bounds", "morton", "sort", "hierarchy", "finalize"))
