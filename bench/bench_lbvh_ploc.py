@@ -98,8 +98,10 @@ def section_lbvh(runs, emb_runs, lines):
                      f"{wall / emb:.3f} (1/{emb / wall:.1f}) | {bvh.stats()['sah']:.2f} |")
         print(lines[-1], flush=True)
     lines += ["", "Stage times in ms (device profiling); `bounds` is the triangle upload "
-              "(boxes, centroids) plus the centroid bounds reduction, `finalize` the shared "
-              "bottom-up bounds + SAH collapse + breadth-first layout + triangle reorder.", ""]
+              "(boxes, centroids) plus the centroid bounds reduction, `hierarchy` the boxes "
+              "gathered into Morton order and the one bottom-up walk that builds the tree "
+              "with its bounds and SAH collapse, `finalize` the canonical layout + triangle "
+              "reorder.", ""]
 
 
 def section_meshes(mesh_list, runs, emb_runs, lines):
