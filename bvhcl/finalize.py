@@ -1,7 +1,8 @@
 """Raw builder tree -> canonical BVH (kernels/finalize.cl), shared by every builder.
 
 Bottom-up in one launch: parent links, exact bounds from primitive boxes, counts,
-heights and SAH cost, and (when the builder asks) the SAH leaf collapse. Then the emit:
+heights and SAH cost, and (when the builder asks) the SAH leaf collapse; skipped when the
+builder made these itself (RawTree.bottom_up: LBVH's walk, PLOC's merges). Then the emit:
 for range trees (RawTree.contiguous) the child pairs sorted by parent height are written
 in one launch (one host read); other trees take a breadth-first emit with one launch
 set and one read per level that also lays leaf primitives out contiguously. Last, the
@@ -38,10 +39,11 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
              timer: Timer) -> Finalized:
     dev, n_raw = geom.dev, tree.n_raw
     ks = dev.kernels("finalize.cl")
-    bu = tree.bottom_up
-    if bu is None:
+    bu, parent = tree.bottom_up, None
+    if bu is None or not tree.contiguous:       # the breadth-first emit walks parents too
         parent = dev.empty(4 * n_raw)
         dev.run(ks["raw_parents"], n_raw, tree.raw, n_raw, parent, timer=timer, stage="finalize")
+    if bu is None:
         visits = dev.zeros(4 * n_raw)
         bu = BottomUp(dev, n_raw)
         in_order = tree.boxes_in_order is not None
@@ -49,8 +51,6 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
                 tree.boxes_in_order if in_order else geom.boxes, in_order, parent, visits,
                 bu.box, bu.meta, *collapse_rule(policy, cost, tree.sah_collapse),
                 timer=timer, stage="finalize")
-    elif not tree.contiguous:
-        raise ValueError("a builder's own bottom-up results need a range tree")
     if tree.contiguous:
         nodes, n_nodes, prims, depth = _emit_range(geom, tree, bu, ks, timer)
     else:

@@ -1,5 +1,6 @@
-/* Bottom-up node results shared by finalize.cl raw_bottom_up and lbvh.cl lbvh_apetrei
- * (which builds the LBVH hierarchy and these in the same walk). */
+/* Bottom-up node results shared by finalize.cl raw_bottom_up, lbvh.cl lbvh_apetrei
+ * (which builds the LBVH hierarchy and these in the same walk) and ploc.cl (which makes
+ * them as clusters merge). */
 #ifndef BVHCL_BOTTOM_UP_H
 #define BVHCL_BOTTOM_UP_H
 #include "handoff.h"
@@ -47,17 +48,11 @@ inline void leaf_node(Box *b, uint2 *m, uint first, uint count, float isect_cost
     *m = (uint2)(first, IS_LEAF);
 }
 
-/* (b, m), the node a work-item holds, becomes its parent: combined with the sibling's
- * results, which another work-item stored (read through handoff.h). Left to right
- * whichever child arrived last, so the float sums (and the sign of zero in min/max)
- * do not depend on arrival order. */
-inline void combine_sibling(global const Box *node_box, global const uint2 *meta, uint sib,
-                            bool sib_is_right, Box *b, uint2 *m, CollapseRule cm)
+/* The parent of (bl, ml) and (br, mr), left and right child, into (b, m). Always left
+ * to right, so the float sums (and the sign of zero in min/max) do not depend on which
+ * child a walk reached first. */
+inline void combine(Box bl, uint2 ml, Box br, uint2 mr, CollapseRule cm, Box *b, uint2 *m)
 {
-    Box bs = load_box(node_box, sib);
-    uint2 ms = handoff_load_uint2(meta + sib);
-    Box bl = sib_is_right ? *b : bs, br = sib_is_right ? bs : *b;
-    uint2 ml = sib_is_right ? *m : ms, mr = sib_is_right ? ms : *m;
     Box pb = box_union(bl, br);
     uint cnt = unpack_count(bl.hi.w) + unpack_count(br.hi.w);
     float area = box_area(pb.lo, pb.hi);
@@ -70,6 +65,17 @@ inline void combine_sibling(global const Box *node_box, global const uint2 *meta
     uint h = max(ml.y & ~IS_LEAF, mr.y & ~IS_LEAF) + 1;
     *b = pb;
     *m = (uint2)(min(ml.x, mr.x), make_leaf ? IS_LEAF : h);
+}
+
+/* (b, m), the node a work-item holds, becomes its parent: combined with the sibling's
+ * results, which another work-item stored (read through handoff.h). */
+inline void combine_sibling(global const Box *node_box, global const uint2 *meta, uint sib,
+                            bool sib_is_right, Box *b, uint2 *m, CollapseRule cm)
+{
+    Box bs = load_box(node_box, sib);
+    uint2 ms = handoff_load_uint2(meta + sib);
+    if (sib_is_right) combine(*b, *m, bs, ms, cm, b, m);
+    else combine(bs, ms, *b, *m, cm, b, m);
 }
 
 #endif

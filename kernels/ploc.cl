@@ -11,6 +11,7 @@
  * allocated downwards from n - 2, so the last merge (the root) is raw node 0; the leaves
  * are raw nodes n - 1 .. 2n - 2 in Morton order. */
 #include "bvh.h"
+#include "bottom_up.h"
 
 inline float8 vmin8(float8 a, float8 b) { return a < b ? a : b; }   /* see bvh.h vmin4 */
 inline float8 vmax8(float8 a, float8 b) { return a > b ? a : b; }
@@ -23,15 +24,25 @@ inline float8 vmax8(float8 a, float8 b) { return a > b ? a : b; }
 #define RADIUS 8
 #endif
 
+/* Finalize's bottom-up results (bottom_up.h node_box, meta) are made here too: a
+ * cluster carries its node's (cl_box with SAH cost and count in the w lanes, cl_meta),
+ * so a merge combines what it reads anyway and stores the new node's. */
 kernel void ploc_init(global const Box *prim_boxes, global const uint *order, uint n,
                       global uint2 *raw, global uint *cl_node, global Box *cl_box,
-                      global uint *state)
+                      global uint2 *cl_meta, global uint *state, global Box *node_box,
+                      global uint2 *meta, float isect_cost)
 {
     uint i = get_global_id(0);
     if (i >= n) return;
     raw[n - 1 + i] = (uint2)(RAW_LEAF | i, 1u);
     cl_node[i] = n - 1 + i;
-    cl_box[i] = prim_boxes[order[i]];
+    Box b = prim_boxes[order[i]];
+    uint2 m;
+    leaf_node(&b, &m, i, 1u, isect_cost);
+    cl_box[i] = b;
+    cl_meta[i] = m;
+    node_box[n - 1 + i] = b;
+    meta[n - 1 + i] = m;
     if (i == 0) {
         state[0] = n;           /* live clusters */
         state[1] = n - 1;       /* raw inner nodes allocated so far count down from here */
@@ -131,9 +142,13 @@ kernel void ploc_flags(global const uint *nn, global const uint *state, uint cap
 kernel void ploc_compact(global const uint *nn, global const uint *state, uint cap,
                          global const uint *offsets, global const uint *total,
                          global const uint *cl_node, global const Box *cl_box,
-                         global uint2 *raw, global uint *out_node, global Box *out_box,
-                         global uint *state_out)
+                         global const uint2 *cl_meta, global uint2 *raw,
+                         global uint *out_node, global Box *out_box, global uint2 *out_meta,
+                         global uint *state_out, global Box *node_box, global uint2 *meta,
+                         float trav_cost, float isect_cost, uint leaf_size,
+                         uint max_leaf_size, uint do_collapse)
 {
+    CollapseRule cm = {trav_cost, isect_cost, leaf_size, max_leaf_size, do_collapse};
     uint i = get_global_id(0);
     uint m = state[0];
     uint kept = offsets[cap];                    /* survivors: sum of the keep flags */
@@ -149,11 +164,18 @@ kernel void ploc_compact(global const uint *nn, global const uint *state, uint c
     if (mutual) {
         uint node = state[1] - 1 - (offsets[cap + i] - kept);
         raw[node] = (uint2)(cl_node[i], cl_node[j]);
+        Box b;
+        uint2 mm;
+        combine(cl_box[i], cl_meta[i], cl_box[j], cl_meta[j], cm, &b, &mm);
+        node_box[node] = b;
+        meta[node] = mm;
         out_node[dst] = node;
-        out_box[dst] = box_union(cl_box[i], cl_box[j]);
+        out_box[dst] = b;
+        out_meta[dst] = mm;
     } else {
         out_node[dst] = cl_node[i];
         out_box[dst] = cl_box[i];
+        out_meta[dst] = cl_meta[i];
     }
 }
 
@@ -171,9 +193,13 @@ inline ulong ploc_pair_key(global const Box *cl_box, int a, int j)   /* a < j */
     return ((ulong)as_uint(d) << 32) | (ulong)((j - a) << 2) | ((ulong)(a & 1) << 1);
 }
 
-kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint *state,
-                        global uint *nn, global uint2 *raw)
+kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint2 *cl_meta,
+                        global uint *state, global uint *nn, global uint2 *raw,
+                        global Box *node_box,
+                        global uint2 *meta, float trav_cost, float isect_cost,
+                        uint leaf_size, uint max_leaf_size, uint do_collapse)
 {
+    CollapseRule cm = {trav_cost, isect_cost, leaf_size, max_leaf_size, do_collapse};
     if (get_global_id(0) != 0) return;
     int m = (int)state[0];
     uint next = state[1];
@@ -202,10 +228,17 @@ kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint *s
             if (mutual) {
                 uint node = next - 1 - rank++;
                 raw[node] = (uint2)(cl_node[i], cl_node[j]);
-                cl_box[w] = box_union(cl_box[i], cl_box[j]);
+                Box b;
+                uint2 mm;
+                combine(cl_box[i], cl_meta[i], cl_box[j], cl_meta[j], cm, &b, &mm);
+                node_box[node] = b;
+                meta[node] = mm;
+                cl_box[w] = b;
+                cl_meta[w] = mm;
                 cl_node[w] = node;
             } else {
                 cl_box[w] = cl_box[i];
+                cl_meta[w] = cl_meta[i];
                 cl_node[w] = cl_node[i];
             }
             ++w;

@@ -254,3 +254,35 @@ def test_apetrei_walk_equals_karras_and_finalize(bits, case, monkeypatch):
                         dev.read(meta, np.uint32, 2 * n_raw)]
         for name, want, got in zip(("raw", "node_box", "meta"), out["karras"], out["apetrei"]):
             assert (got == want).all(), (std, name, int(np.flatnonzero(got != want)[0]))
+
+
+@pytest.mark.parametrize("method", ["lbvh", "ploc"])
+@pytest.mark.parametrize("scene", ["soup", "identical", "icosphere"])
+def test_builder_bottom_up_equals_finalize(method, scene, monkeypatch):
+    """LBVH and PLOC make finalize's bottom-up results themselves (the LBVH walk, PLOC's
+    merges); they must equal, bit for bit, what raw_bottom_up computes over the same raw
+    tree, on both hand-off paths and with the cost model and leaf sizes changed."""
+    from bvhcl.builders import BUILDERS, LeafPolicy, collapse_rule
+    from bvhcl.cost import CostModel
+    mesh = {"soup": lambda: scenes.random_soup(3000, seed=2),
+            "identical": lambda: bvhcl.Mesh(np.tile(np.eye(3, dtype=np.float32), (1, 1)),
+                                            np.zeros((500, 3), np.uint32) + [0, 1, 2]),
+            "icosphere": lambda: scenes.icosphere(4)}[scene]()
+    policy, cost = LeafPolicy(2, 6), CostModel(1.5, 0.8)
+    dev = bvhcl.get_device()
+    for std in ("CL3.0", "CL1.2"):
+        monkeypatch.setattr(dev, "cl_std", std)
+        monkeypatch.setattr(dev, "_programs", {})
+        geom = geometry.upload(dev, mesh, Timer())
+        tree = BUILDERS[method].build(geom, policy, cost, Timer())
+        n_raw, fin = tree.n_raw, dev.kernels("finalize.cl")
+        parent = dev.empty(4 * n_raw)
+        box, meta = dev.handoff_buffer(32 * n_raw), dev.handoff_buffer(8 * n_raw)
+        dev.run(fin["raw_parents"], n_raw, tree.raw, n_raw, parent)
+        dev.run(fin["raw_bottom_up"], n_raw, tree.raw, n_raw, tree.prim_order, geom.boxes, 0,
+                parent, dev.zeros(4 * n_raw), box, meta, *collapse_rule(policy, cost, True))
+        for name, want, got in (("node_box", box, tree.bottom_up.box),
+                                ("meta", meta, tree.bottom_up.meta)):
+            w = dev.read(want, np.uint32, (8 if name == "node_box" else 2) * n_raw)
+            g = dev.read(got, np.uint32, len(w))
+            assert (g == w).all(), (std, name, int(np.flatnonzero(g != w)[0]))

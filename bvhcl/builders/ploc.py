@@ -2,7 +2,9 @@
 device (kernels/ploc.cl). Primitives in Morton order (shared with LBVH) are the first
 clusters; each iteration every cluster finds its nearest neighbour among `radius`
 clusters on either side (surface area of the merged box), mutual nearest neighbours
-merge and one prefix scan compacts the survivors. Then the shared SAH leaf collapse.
+merge and one prefix scan compacts the survivors. Each merge also makes the merged
+node's bounds, count, SAH cost and leaf-collapse decision (kernels/bottom_up.h), so
+finalize skips its bottom-up pass and only lays the tree out.
 
 Options: radius (8), 1..64: search window on either side. Measured on the large shared
 meshes (bench/bench_lbvh_ploc.py, plot bench/results/ploc_radius.png): 16 lowers the
@@ -20,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..prims import exclusive_scan
-from . import RawTree, register
+from . import BottomUp, RawTree, collapse_rule, register
 from .lbvh import sorted_morton
 
 SYNC_EVERY = 3
@@ -46,11 +48,14 @@ def build_ploc(geom, policy, cost, timer, radius=8, morton_bits=30):
     raw = dev.empty(8 * (2 * n - 1))
     node = [dev.empty(4 * n), dev.empty(4 * n)]
     box = [dev.empty(32 * n), dev.empty(32 * n)]
+    meta = [dev.empty(8 * n), dev.empty(8 * n)]
     state = [dev.empty(8), dev.empty(8)]
     nn = dev.empty(4 * n)
     flags = dev.empty(4 * 2 * n)
-    dev.run(ks["ploc_init"], n, geom.boxes, order, n, raw, node[0], box[0], state[0],
-            timer=timer, stage="ploc")
+    bu = BottomUp(dev, 2 * n - 1)
+    rule = collapse_rule(policy, cost, True)
+    dev.run(ks["ploc_init"], n, geom.boxes, order, n, raw, node[0], box[0], meta[0], state[0],
+            bu.box, bu.meta, rule[1], timer=timer, stage="ploc")
     m, force = n, False
     while m > TAIL:
         cap = m                      # a bound on the live count for this batch
@@ -62,15 +67,15 @@ def build_ploc(geom, policy, cost, timer, radius=8, morton_bits=30):
             total = exclusive_scan(dev, flags, 2 * cap, timer=timer, stage="ploc",
                                    read_total=False)
             dev.run(ks["ploc_compact"], cap, nn, state[0], cap, flags, total, node[0], box[0],
-                    raw, node[1], box[1], state[1], timer=timer, stage="ploc")
-            node.reverse()
-            box.reverse()
-            state.reverse()
+                    meta[0], raw, node[1], box[1], meta[1], state[1], bu.box, bu.meta, *rule,
+                    timer=timer, stage="ploc")
+            for pair in (node, box, meta, state):
+                pair.reverse()
         live = int(dev.read(state[0], np.uint32, 2)[0])
         force = live == m            # a whole batch without a merge: force one
         m = live
     if m > 1:
-        dev.run(ks["ploc_finish"], 1, node[0], box[0], state[0], nn, raw, local=1,
-                timer=timer, stage="ploc")
-    return RawTree(raw, 2 * n - 1, order, sah_collapse=True, contiguous=False,
+        dev.run(ks["ploc_finish"], 1, node[0], box[0], meta[0], state[0], nn, raw, bu.box, bu.meta,
+                *rule, local=1, timer=timer, stage="ploc")
+    return RawTree(raw, 2 * n - 1, order, sah_collapse=True, contiguous=False, bottom_up=bu,
                    stages=("bounds", "morton", "sort", "ploc", "finalize"))
