@@ -138,6 +138,30 @@ kernel void ploc_flags(global const uint *nn, global const uint *state, uint cap
     flags[cap + i] = merge;
 }
 
+/* Cluster i into slot dst of the out arrays, merged with cluster j into raw node `node`
+ * unless j is INVALID_INDEX. The out arrays may be the cluster arrays themselves when
+ * dst <= i < j (everything is read before anything is written). */
+inline void emit_cluster(uint i, uint j, uint node, uint dst, global const uint *cl_node,
+                         global const Box *cl_box, global const uint2 *cl_meta,
+                         global uint2 *raw, global uint *out_node, global Box *out_box,
+                         global uint2 *out_meta, global Box *node_box, global uint2 *meta,
+                         CollapseRule cm)
+{
+    uint x = cl_node[i];
+    Box b = cl_box[i];
+    uint2 m = cl_meta[i];
+    if (j != INVALID_INDEX) {
+        raw[node] = (uint2)(x, cl_node[j]);
+        combine(b, m, cl_box[j], cl_meta[j], cm, &b, &m);
+        node_box[node] = b;
+        meta[node] = m;
+        x = node;
+    }
+    out_node[dst] = x;
+    out_box[dst] = b;
+    out_meta[dst] = m;
+}
+
 /* Writes the surviving clusters in order, makes the merged nodes, updates the state. */
 kernel void ploc_compact(global const uint *nn, global const uint *state, uint cap,
                          global const uint *offsets, global const uint *total,
@@ -160,23 +184,9 @@ kernel void ploc_compact(global const uint *nn, global const uint *state, uint c
     uint j = nn[i];
     uint mutual = j != INVALID_INDEX && nn[j] == i;
     if (mutual && i > j) return;                 /* absorbed by cluster j */
-    uint dst = offsets[i];
-    if (mutual) {
-        uint node = state[1] - 1 - (offsets[cap + i] - kept);
-        raw[node] = (uint2)(cl_node[i], cl_node[j]);
-        Box b;
-        uint2 mm;
-        combine(cl_box[i], cl_meta[i], cl_box[j], cl_meta[j], cm, &b, &mm);
-        node_box[node] = b;
-        meta[node] = mm;
-        out_node[dst] = node;
-        out_box[dst] = b;
-        out_meta[dst] = mm;
-    } else {
-        out_node[dst] = cl_node[i];
-        out_box[dst] = cl_box[i];
-        out_meta[dst] = cl_meta[i];
-    }
+    uint node = mutual ? state[1] - 1 - (offsets[cap + i] - kept) : 0u;
+    emit_cluster(i, mutual ? j : INVALID_INDEX, node, offsets[i], cl_node, cl_box, cl_meta,
+                 raw, out_node, out_box, out_meta, node_box, meta, cm);
 }
 
 /* The last iterations, once few clusters are left (host: TAIL), run in one work-item:
@@ -225,22 +235,9 @@ kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint2 *
             uint j = nn[i];
             uint mutual = nn[j] == (uint)i;
             if (mutual && (uint)i > j) continue;
-            if (mutual) {
-                uint node = next - 1 - rank++;
-                raw[node] = (uint2)(cl_node[i], cl_node[j]);
-                Box b;
-                uint2 mm;
-                combine(cl_box[i], cl_meta[i], cl_box[j], cl_meta[j], cm, &b, &mm);
-                node_box[node] = b;
-                meta[node] = mm;
-                cl_box[w] = b;
-                cl_meta[w] = mm;
-                cl_node[w] = node;
-            } else {
-                cl_box[w] = cl_box[i];
-                cl_meta[w] = cl_meta[i];
-                cl_node[w] = cl_node[i];
-            }
+            uint node = mutual ? next - 1 - rank++ : 0u;
+            emit_cluster((uint)i, mutual ? j : INVALID_INDEX, node, (uint)w, cl_node, cl_box,
+                         cl_meta, raw, cl_node, cl_box, cl_meta, node_box, meta, cm);
             ++w;
         }
         next -= rank;
