@@ -26,8 +26,10 @@ class Geometry:
 
 def upload(dev: Device, mesh: Mesh, timer: Timer) -> Geometry:
     n = mesh.n_faces
-    vbuf = dev.to_device(mesh.vertices)
-    fbuf = dev.to_device(mesh.faces)
+    # read in place on CPU devices (the build ends in a blocking read, and a Mesh's
+    # arrays do not change): no 24 MB copy into new buffers per icosphere(8) build
+    vbuf = dev.read_only(mesh.vertices)
+    fbuf = dev.read_only(mesh.faces)
     boxes = dev.empty(32 * n)
     centroids = dev.empty(16 * n)
     ks = dev.kernels("geometry.cl")
