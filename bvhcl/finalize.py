@@ -18,7 +18,7 @@ from .builders import BottomUp, LeafPolicy, RawTree, collapse_rule
 from .cost import CostModel
 from .device import Timer
 from .geometry import Geometry, gather_triangles
-from .prims import exclusive_scan, radix_sort
+from .prims import SORT_BLOCK_MIN, SORT_BLOCKS_MAX, exclusive_scan
 
 NODE_DTYPE = np.dtype([("lo", "<f4", (3,)), ("first", "<u4"), ("hi", "<f4", (3,)), ("count", "<u4")])
 assert NODE_DTYPE.itemsize == 32
@@ -67,19 +67,24 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
 
 def _emit_range(geom, tree, bu, ks, timer):
     dev, n_raw = geom.dev, tree.n_raw
-    flags = dev.empty(4 * n_raw)
-    dev.run(ks["inner_flags"], n_raw, bu.meta, n_raw, flags, timer=timer, stage="finalize")
-    total = exclusive_scan(dev, flags, n_raw, timer=timer, stage="finalize", read_total=False)
+    # kept inner nodes by decreasing height, ties by raw index (finalize.cl counting sort)
+    nblocks = min(SORT_BLOCKS_MAX, max(1, n_raw // SORT_BLOCK_MIN))
+    block = (n_raw + nblocks - 1) // nblocks
+    nblocks = (n_raw + block - 1) // block
+    hist = dev.empty(4 * 256 * nblocks)
+    dev.run(ks["height_histogram"], nblocks, bu.meta, n_raw, block, nblocks, hist, local=1,
+            timer=timer, stage="finalize")
+    total = exclusive_scan(dev, hist, 256 * nblocks, timer=timer, stage="finalize",
+                           read_total=False)
     # one read for both numbers: every host sync costs ~90 us on PoCL
     dev.run(ks["tree_info"], 1, bu.meta, total, local=1, timer=timer, stage="finalize")
     both = dev.read(total, np.uint32, 2)
     n_pairs, depth = int(both[0]), int(both[1])
     if depth > MAX_HEIGHT:
         raise RuntimeError(f"tree depth {depth} exceeds {MAX_HEIGHT} (a builder bug)")
-    keys = dev.empty(4 * max(1, n_pairs))
     lst = dev.empty(4 * max(1, n_pairs))
-    dev.run(ks["pair_keys"], n_raw, bu.meta, flags, n_raw, keys, lst, timer=timer, stage="finalize")
-    _, lst = radix_sort(dev, keys, lst, n_pairs, key_bits=8, timer=timer, stage="finalize")
+    dev.run(ks["height_scatter"], nblocks, bu.meta, n_raw, block, nblocks, hist, lst, local=1,
+            timer=timer, stage="finalize")
     dev.run(ks["pair_slots"], n_pairs, lst, n_pairs, bu.meta, timer=timer, stage="finalize")
     n_nodes = 1 + 2 * n_pairs
     nodes = dev.empty(32 * n_nodes)

@@ -71,30 +71,47 @@ inline bool kept_inner(uint2 m) { return !(m.y & IS_LEAF); }
 
 /* --- range trees ------------------------------------------------------------------ */
 
-kernel void inner_flags(global const uint2 *meta, uint n_raw, global uint *flags)
+/* The kept inner nodes by decreasing height, ties by raw index: a stable counting sort
+ * over blocks of raw nodes (one work-item per block, sequential inside, as prims.cl's
+ * radix sort), digit 255 - height; hist is digit-major ([256][nblocks]) so one
+ * exclusive scan gives every block its output offsets and the scan's total is the
+ * number of kept inner nodes. Heights above 255 (a builder bug the host reports) are
+ * clamped so they cannot index out of bounds. */
+inline uint height_digit(uint2 m) { return 255u - min(m.y, 255u); }
+
+kernel void height_histogram(global const uint2 *meta, uint n_raw, uint block, uint nblocks,
+                             global uint *hist)
 {
-    uint i = get_global_id(0);
-    if (i < n_raw) flags[i] = kept_inner(meta[i]) ? 1u : 0u;
+    uint b = get_global_id(0);
+    if (b >= nblocks) return;
+    uint cnt[256];
+    for (uint d = 0; d < 256; ++d) cnt[d] = 0;
+    uint end = min(n_raw, (b + 1) * block);
+    for (uint i = b * block; i < end; ++i) {
+        uint2 m = meta[i];
+        if (kept_inner(m)) cnt[height_digit(m)]++;
+    }
+    for (uint d = 0; d < 256; ++d) hist[d * nblocks + b] = cnt[d];
+}
+
+kernel void height_scatter(global const uint2 *meta, uint n_raw, uint block, uint nblocks,
+                           global const uint *offsets, global uint *list)
+{
+    uint b = get_global_id(0);
+    if (b >= nblocks) return;
+    uint off[256];
+    for (uint d = 0; d < 256; ++d) off[d] = offsets[d * nblocks + b];
+    uint end = min(n_raw, (b + 1) * block);
+    for (uint i = b * block; i < end; ++i) {
+        uint2 m = meta[i];
+        if (kept_inner(m)) list[off[height_digit(m)]++] = i;
+    }
 }
 
 /* info = (kept inner nodes, from the scan; depth = the root's height): one host read. */
 kernel void tree_info(global const uint2 *meta, global uint *info)
 {
     if (get_global_id(0) == 0) info[1] = meta[0].y & ~IS_LEAF;
-}
-
-/* Compacts the kept inner nodes (scan of inner_flags) with their sort keys: parents of
- * greater height first. */
-kernel void pair_keys(global const uint2 *meta, global const uint *scanned, uint n_raw,
-                      global uint *keys, global uint *list)
-{
-    uint i = get_global_id(0);
-    if (i >= n_raw) return;
-    uint2 m = meta[i];
-    if (!kept_inner(m)) return;
-    uint k = scanned[i];
-    keys[k] = 255u - m.y;
-    list[k] = i;
 }
 
 /* A kept inner node's range start is no longer needed: its pair index takes the slot. */
