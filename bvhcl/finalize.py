@@ -85,7 +85,6 @@ def _emit_range(geom, tree, bu, ks, timer):
     lst = dev.empty(4 * max(1, n_pairs))
     dev.run(ks["height_scatter"], nblocks, bu.meta, n_raw, block, nblocks, hist, lst, local=1,
             timer=timer, stage="finalize")
-    dev.run(ks["pair_slots"], n_pairs, lst, n_pairs, bu.meta, timer=timer, stage="finalize")
     n_nodes = 1 + 2 * n_pairs
     nodes = dev.empty(32 * n_nodes)
     dev.run(ks["emit_pairs"], n_pairs + 1, lst, n_pairs, tree.raw, bu.box, bu.meta, nodes,

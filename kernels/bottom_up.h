@@ -8,7 +8,7 @@
 /* Per raw node, packed so a child costs two cache-line reads: node_box[x] with the SAH
  * cost in lo.w and the primitive count in hi.w (uint bits | COUNT_TAG, so the lane is
  * never a denormal: those make PoCL's vector code several times slower); meta[x] =
- * (range start, or for kept inner nodes after pair_slots their pair index;
+ * (range start, or for kept inner nodes after height_scatter their pair index;
  * height | IS_LEAF). */
 #define IS_LEAF 0x80000000u
 #define COUNT_TAG 0x40000000u

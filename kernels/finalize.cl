@@ -4,7 +4,7 @@
  * heights and SAH cost, with the optional SAH leaf collapse. Then one of two emits:
  * - range trees (every subtree covers a contiguous range of the builder's primitive
  *   order: midpoint, SAH builders, LBVH): the child pairs of all inner nodes, ordered by
- *   decreasing height of their parent (a one-digit radix sort, ties by raw index), are
+ *   decreasing height of their parent (a counting sort straight from the bottom-up meta, ties by raw index), are
  *   written in one launch. A child's height is below its parent's, so every child index
  *   is greater than its parent's, with no per-level host round trip.
  * - other trees (PLOC): a top-down breadth-first emit, one launch set per level, that
@@ -94,7 +94,9 @@ kernel void height_histogram(global const uint2 *meta, uint n_raw, uint block, u
     for (uint d = 0; d < 256; ++d) hist[d * nblocks + b] = cnt[d];
 }
 
-kernel void height_scatter(global const uint2 *meta, uint n_raw, uint block, uint nblocks,
+/* Also gives each kept inner node its pair index in meta.x (its range start is no longer
+ * needed): emit_pairs finds a child's children there. */
+kernel void height_scatter(global uint2 *meta, uint n_raw, uint block, uint nblocks,
                            global const uint *offsets, global uint *list)
 {
     uint b = get_global_id(0);
@@ -104,7 +106,10 @@ kernel void height_scatter(global const uint2 *meta, uint n_raw, uint block, uin
     uint end = min(n_raw, (b + 1) * block);
     for (uint i = b * block; i < end; ++i) {
         uint2 m = meta[i];
-        if (kept_inner(m)) list[off[height_digit(m)]++] = i;
+        if (!kept_inner(m)) continue;
+        uint k = off[height_digit(m)]++;
+        list[k] = i;
+        meta[i].x = k;
     }
 }
 
@@ -112,13 +117,6 @@ kernel void height_scatter(global const uint2 *meta, uint n_raw, uint block, uin
 kernel void tree_info(global const uint2 *meta, global uint *info)
 {
     if (get_global_id(0) == 0) info[1] = meta[0].y & ~IS_LEAF;
-}
-
-/* A kept inner node's range start is no longer needed: its pair index takes the slot. */
-kernel void pair_slots(global const uint *list, uint n_pairs, global uint2 *meta)
-{
-    uint k = get_global_id(0);
-    if (k < n_pairs) meta[list[k]].x = k;
 }
 
 inline void write_child(global Node *nodes, uint idx, uint x, global const Box *node_box,
