@@ -67,7 +67,7 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
 
 def _emit_range(geom, tree, bu, ks, timer):
     dev, n_raw = geom.dev, tree.n_raw
-    # kept inner nodes by decreasing height, ties by raw index (finalize.cl counting sort)
+    # pair indices of the kept inner nodes: by decreasing height, ties by raw index
     nblocks = min(SORT_BLOCKS_MAX, max(1, n_raw // SORT_BLOCK_MIN))
     block = (n_raw + nblocks - 1) // nblocks
     nblocks = (n_raw + block - 1) // block
@@ -82,12 +82,11 @@ def _emit_range(geom, tree, bu, ks, timer):
     n_pairs, depth = int(both[0]), int(both[1])
     if depth > MAX_HEIGHT:
         raise RuntimeError(f"tree depth {depth} exceeds {MAX_HEIGHT} (a builder bug)")
-    lst = dev.empty(4 * max(1, n_pairs))
-    dev.run(ks["height_scatter"], nblocks, bu.meta, n_raw, block, nblocks, hist, lst, local=1,
+    dev.run(ks["height_scatter"], nblocks, bu.meta, n_raw, block, nblocks, hist, local=1,
             timer=timer, stage="finalize")
     n_nodes = 1 + 2 * n_pairs
     nodes = dev.empty(32 * n_nodes)
-    dev.run(ks["emit_pairs"], n_pairs + 1, lst, n_pairs, tree.raw, bu.box, bu.meta, nodes,
+    dev.run(ks["emit_pairs"], n_raw, n_raw, tree.raw, bu.box, bu.meta, nodes,
             timer=timer, stage="finalize")
     return nodes, n_nodes, tree.prim_order, depth
 

@@ -94,10 +94,10 @@ kernel void height_histogram(global const uint2 *meta, uint n_raw, uint block, u
     for (uint d = 0; d < 256; ++d) hist[d * nblocks + b] = cnt[d];
 }
 
-/* Also gives each kept inner node its pair index in meta.x (its range start is no longer
- * needed): emit_pairs finds a child's children there. */
+/* Gives each kept inner node its pair index, its position in that order, in meta.x (its
+ * range start is no longer needed): emit_pairs places its children by it. */
 kernel void height_scatter(global uint2 *meta, uint n_raw, uint block, uint nblocks,
-                           global const uint *offsets, global uint *list)
+                           global const uint *offsets)
 {
     uint b = get_global_id(0);
     if (b >= nblocks) return;
@@ -106,10 +106,7 @@ kernel void height_scatter(global uint2 *meta, uint n_raw, uint block, uint nblo
     uint end = min(n_raw, (b + 1) * block);
     for (uint i = b * block; i < end; ++i) {
         uint2 m = meta[i];
-        if (!kept_inner(m)) continue;
-        uint k = off[height_digit(m)]++;
-        list[k] = i;
-        meta[i].x = k;
+        if (kept_inner(m)) meta[i].x = off[height_digit(m)]++;
     }
 }
 
@@ -128,20 +125,22 @@ inline void write_child(global Node *nodes, uint idx, uint x, global const Box *
     else write_node(nodes + idx, b, m.x, unpack_count(b.hi.w));
 }
 
-/* Node 0 is the root; the children of the k-th inner node in key order are nodes
- * 1 + 2k and 2 + 2k. Work-item n_pairs writes the root. */
-kernel void emit_pairs(global const uint *list, uint n_pairs, global const uint2 *raw,
-                       global const Box *node_box, global const uint2 *meta, global Node *nodes)
+/* Node 0 is the root; the children of the k-th inner node in height order (its pair
+ * index, meta.x) are nodes 1 + 2k and 2 + 2k. One work-item per raw node, in raw order,
+ * so raw and meta stream and the child reads stay near (LBVH's children are next to
+ * their parent); only the node writes scatter. 13.6 -> 8.9 ms on icosphere(8) against
+ * one work-item per pair in height order. */
+kernel void emit_pairs(uint n_raw, global const uint2 *raw, global const Box *node_box,
+                       global const uint2 *meta, global Node *nodes)
 {
-    uint k = get_global_id(0);
-    if (k > n_pairs) return;
-    if (k == n_pairs) {
-        write_child(nodes, 0, 0, node_box, meta);
-        return;
-    }
-    uint2 c = raw[list[k]];
-    write_child(nodes, 1 + 2 * k, c.x, node_box, meta);
-    write_child(nodes, 2 + 2 * k, c.y, node_box, meta);
+    uint i = get_global_id(0);
+    if (i >= n_raw) return;
+    if (i == 0) write_child(nodes, 0, 0, node_box, meta);
+    uint2 m = meta[i];
+    if (!kept_inner(m)) return;
+    uint2 c = raw[i];
+    write_child(nodes, 1 + 2 * m.x, c.x, node_box, meta);
+    write_child(nodes, 2 + 2 * m.x, c.y, node_box, meta);
 }
 
 /* --- other trees: breadth-first emit ------------------------------------------------ */
