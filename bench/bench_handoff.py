@@ -31,12 +31,11 @@ def main(argv=None):
     dev = bvhcl.get_device()
     native = dev.cl_std
     stds = [native] + (["CL1.2"] if native != "CL1.2" else [])
-    programs = {std: {} for std in stds}           # each path keeps its own built kernels
     times = {(std, what): [] for std in stds for what in ("lbvh", "collapse8")}
     trees = {}
 
-    def use(std):
-        dev.cl_std, dev._programs = std, programs[std]
+    def use(std):                                  # programs are cached per -cl-std
+        dev.cl_std = std
 
     try:
         for r in range(rounds + 1):                # round 0 compiles and warms up

@@ -366,6 +366,9 @@ def validate_tree(nodes, prim_ids, mesh: Mesh):
     return
 
 
+MAX_FACES = 1 << 30      # kernels/bottom_up.h COUNT_TAG, binned_sah.cl ID_TAG
+
+
 def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
           max_leaf_size: int | None = None, traversal_cost: float = 1.0,
           intersection_cost: float = 1.0, **options) -> BVH:
@@ -380,7 +383,8 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
     one leaf, built without any kernel launch. leaf_size (4): nodes with at most
     this many primitives become leaves. max_leaf_size (default max(8, leaf_size)): the
     largest leaf that SAH termination or collapse may make. traversal_cost (1.0),
-    intersection_cost (1.0): the SAH cost model. Other keyword options go to the builder."""
+    intersection_cost (1.0): the SAH cost model. Other keyword options go to the builder.
+    At most 2^30 - 1 faces (ValueError above)."""
     mesh = as_mesh(mesh)
     if method == "auto":
         return _build_auto(mesh, leaf_size, device, options, max_leaf_size=max_leaf_size,
@@ -401,6 +405,9 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
     policy = LeafPolicy(int(leaf_size), int(max_leaf_size))
     cost = CostModel(float(traversal_cost), float(intersection_cost))
     dev = get_device(device)
+    if mesh.n_faces >= MAX_FACES:
+        raise ValueError(f"mesh: {mesh.n_faces} faces; bvhcl builds at most {MAX_FACES - 1} "
+                         "(primitive ids and counts are 30-bit on the device)")
     if mesh.n_faces == 0:
         return BVH(mesh, np.zeros(0, NODE_DTYPE), np.zeros(0, np.uint32), 0, method, opts,
                    cost, policy, device=dev)

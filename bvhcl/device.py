@@ -61,7 +61,7 @@ def _opencl_c_std(dev: cl.Device) -> str:
     if 3 in versions and {"__opencl_c_atomic_order_acq_rel",
                             "__opencl_c_atomic_scope_device"} <= features:
         return "CL3.0"
-    if dev.opencl_c_version.startswith("OpenCL C 2."):
+    if 2 in versions or dev.opencl_c_version.startswith("OpenCL C 2."):
         return "CL2.0"
     return "CL1.2"
 
@@ -191,7 +191,7 @@ class Device:
 
     def kernels(self, filename: str, **defines) -> dict:
         """cl.Kernel objects of one kernel file, built once per (file, defines)."""
-        key = (filename, tuple(sorted(defines.items())))
+        key = (filename, self.cl_std, tuple(sorted(defines.items())))
         ks = self._programs.get(key)
         if ks is None:
             t0 = time.perf_counter()

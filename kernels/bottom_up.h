@@ -11,7 +11,7 @@
  * (range start, or for kept inner nodes after height_scatter their pair index;
  * height | IS_LEAF). */
 #define IS_LEAF 0x80000000u
-#define COUNT_TAG 0x40000000u
+#define COUNT_TAG 0x40000000u      /* counts < 2^30: bvh.build refuses larger meshes */
 inline float pack_count(uint c) { return as_float(c | COUNT_TAG); }
 inline uint unpack_count(float w) { return as_uint(w) & ~COUNT_TAG; }
 

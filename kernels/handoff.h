@@ -1,7 +1,7 @@
-/* Bottom-up hand-off between work-items (finalize.cl raw_bottom_up, collapse.cl
- * bin_bottom_up): one work-item per leaf walks towards the root; at each node the second
- * child to arrive (visit counter) combines both children's results, one of which another
- * work-item wrote. For that read to be defined, not merely working in practice:
+/* Bottom-up hand-off between work-items (finalize.cl raw_bottom_up, lbvh.cl
+ * lbvh_apetrei, collapse.cl bin_bottom_up): one work-item per leaf walks towards the
+ * root; at each node the second child to arrive (visit counter) combines both children's
+ * results, one of which another work-item wrote. For that read to be defined, not merely working in practice:
  * - OpenCL C 2.0 and later, with acq_rel atomics at device scope: the counter increment
  *   is an acq_rel read-modify-write, so everything the first arriver wrote before it
  *   happens-before what the second reads after it; the exchanged data stay plain loads

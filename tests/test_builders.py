@@ -98,3 +98,12 @@ def test_unknown_method_and_option():
         bvhcl.build(mesh, method="midpoint", leaf_size=0)
     with pytest.raises(ValueError, match="traversal_cost"):
         bvhcl.build(mesh, method="midpoint", traversal_cost=-1)
+
+
+def test_too_many_faces_is_a_clear_error(monkeypatch):
+    """Primitive ids and counts are 30-bit on the device: larger meshes are refused before
+    anything is built (the limit is lowered here; 2^30 faces would need ~50 GB)."""
+    import bvhcl.bvh
+    monkeypatch.setattr(bvhcl.bvh, "MAX_FACES", 100)
+    with pytest.raises(ValueError, match="mesh: 320 faces; bvhcl builds at most 99"):
+        bvhcl.build(scenes.icosphere(2))

@@ -88,19 +88,46 @@ def test_pocl_binary_cache_reused_across_processes(tmp_path):
 def test_opencl_c_std_follows_device_atomics():
     """kernels/handoff.h relies on -cl-std: acq_rel atomics where the device has them."""
     from bvhcl.device import _opencl_c_std
-    assert bvhcl.get_device().cl_std == "CL3.0"             # PoCL 3.0: acq_rel, device scope
     for d in bvhcl.devices():
         if d.is_oclgrind:
             assert d.cl_std == "CL1.2"
+        elif "portable computing language" in d.name.lower():
+            assert d.cl_std == "CL3.0"                     # PoCL 3.0: acq_rel, device scope
 
-    class Old:                                             # an OpenCL 1.2 runtime's device
+    class Fake:                                            # runtimes without the 3.0 queries
         opencl_c_version = "OpenCL C 1.2 X"
 
         def get_info(self, what):
             raise AttributeError(what)
-    assert _opencl_c_std(Old()) == "CL1.2"
-    Old.opencl_c_version = "OpenCL C 2.0 X"
-    assert _opencl_c_std(Old()) == "CL2.0"
+    assert _opencl_c_std(Fake()) == "CL1.2"
+    Fake.opencl_c_version = "OpenCL C 2.0 X"
+    assert _opencl_c_std(Fake()) == "CL2.0"
+
+
+def test_handoff_path_is_the_one_the_std_promises(monkeypatch):
+    """The acq_rel path (HANDOFF_ACQ_REL) compiles in under CL3.0 on PoCL, the atomics
+    path under CL1.2: otherwise the two-path tests would compare a path with itself."""
+    import numpy as np
+    import pyopencl as cl
+    from bvhcl.device import load_source
+    dev = bvhcl.get_device()
+    if "portable computing language" not in dev.name.lower():
+        pytest.skip("checks PoCL's OpenCL C 3.0 features")
+    src = load_source("lbvh.cl") + """
+kernel void which_path(global uint *out)
+{
+#ifdef HANDOFF_ACQ_REL
+    out[0] = 1u;
+#else
+    out[0] = 0u;
+#endif
+}"""
+    for std, want in (("CL3.0", 1), ("CL1.2", 0)):
+        monkeypatch.setattr(dev, "cl_std", std)
+        prog = cl.Program(dev.context, src).build(options=dev.build_options({}))
+        buf = dev.zeros(16)
+        dev.run(cl.Kernel(prog, "which_path"), 1, buf, local=1)
+        assert dev.read(buf, np.uint32, 1)[0] == want, std
 
 
 @pytest.mark.parametrize("method", ["lbvh", "ploc", "binned_sah"])

@@ -265,8 +265,7 @@ def test_builder_bottom_up_equals_finalize(method, scene, monkeypatch):
     from bvhcl.builders import BUILDERS, LeafPolicy, collapse_rule
     from bvhcl.cost import CostModel
     mesh = {"soup": lambda: scenes.random_soup(3000, seed=2),
-            "identical": lambda: bvhcl.Mesh(np.tile(np.eye(3, dtype=np.float32), (1, 1)),
-                                            np.zeros((500, 3), np.uint32) + [0, 1, 2]),
+            "identical": lambda: scenes.identical(500),
             "icosphere": lambda: scenes.icosphere(4)}[scene]()
     policy, cost = LeafPolicy(2, 6), CostModel(1.5, 0.8)
     dev = bvhcl.get_device()

@@ -182,8 +182,7 @@ def test_small_list_grows(monkeypatch):
 
 
 OCLGRIND_SCRIPT = r'''
-# The builders alone (finalize's known raw_bottom_up race report would flood the log),
-# then the raw tree's primitive order checked on the host.
+# The builders alone, then the raw tree's primitive order checked on the host.
 import numpy as np, bvhcl
 from bvhcl import scenes
 from bvhcl.builders import LeafPolicy, binned_sah as B, get_builder

@@ -73,7 +73,7 @@ def test_uv_and_steps_are_compile_time_options():
     bvh.intersect(o, d, uv=False)
     bvh.intersect(o, d)
     bvh.intersect(o, d, return_steps=True)
-    variants = {tuple(sorted(dict(k[1]))) for k in bvh._device._programs if k[0] == "traverse.cl"}
+    variants = {tuple(sorted(dict(k[-1]))) for k in bvh._device._programs if k[0] == "traverse.cl"}
     assert ("STACK_SIZE",) in variants                       # no u/v, no counters
     assert ("STACK_SIZE", "WANT_UV") in variants
     assert ("COUNT_STEPS", "STACK_SIZE", "WANT_UV") in variants

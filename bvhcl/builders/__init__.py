@@ -30,8 +30,8 @@ class RawTree:
 class BottomUp:
     """Per raw node results of the bottom-up pass (kernels/bottom_up.h): boxes carrying
     SAH cost and count in their w lanes, and meta = (range start, height | IS_LEAF).
-    finalize's raw_bottom_up computes them, or a builder whose hierarchy is built
-    bottom-up anyway (LBVH) in the same walk."""
+    finalize's raw_bottom_up computes them, or the builder itself: LBVH in the walk that
+    builds its hierarchy, PLOC as its clusters merge."""
 
     def __init__(self, dev, n_raw):
         self.box = dev.handoff_buffer(32 * n_raw)

@@ -31,7 +31,8 @@ def sorted_morton(geom, bits: int, timer):
                       key_dtype=np.uint64 if bits > 32 else np.uint32)
 
 
-@register("lbvh", "Morton codes + radix sort + Karras hierarchy (fastest build)", morton_bits=30)
+@register("lbvh", "Morton codes + radix sort + bottom-up radix tree (fastest build)",
+          morton_bits=30)
 def build_lbvh(geom, policy, cost, timer, morton_bits=30):
     dev, n = geom.dev, geom.n
     codes, order = sorted_morton(geom, morton_bits, timer)
