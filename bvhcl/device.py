@@ -190,7 +190,7 @@ class Device:
         return opts
 
     def kernels(self, filename: str, **defines) -> dict:
-        """cl.Kernel objects of one kernel file, built once per (file, defines)."""
+        """cl.Kernel objects of one kernel file, built once per (file, -cl-std, defines)."""
         key = (filename, self.cl_std, tuple(sorted(defines.items())))
         ks = self._programs.get(key)
         if ks is None:
@@ -245,6 +245,14 @@ class Device:
         buf = self.empty(nbytes)
         cl.enqueue_fill_buffer(self.queue, buf, np.uint32(0), 0, nbytes // 4 * 4)
         return buf
+
+    def seed(self, bufs, values):
+        """values[k] (uint32) into the first element of bufs[k], as device-to-device copies
+        from one buffer filled at creation: a host write would wait for the queue to drain
+        (pyopencl's NannyEvent blocks when dropped), ~90 us a sync on PoCL."""
+        src = self.to_device(np.asarray(values, np.uint32))
+        for k, buf in enumerate(bufs):
+            cl.enqueue_copy(self.queue, buf, src, byte_count=4, src_offset=4 * k)
 
     def handoff_buffer(self, nbytes: int) -> cl.Buffer:
         """A buffer that kernels/handoff.h stores into: zeroed under OpenCL C 1.2, where

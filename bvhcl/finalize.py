@@ -18,7 +18,7 @@ from .builders import BottomUp, LeafPolicy, RawTree, collapse_rule
 from .cost import CostModel
 from .device import Timer
 from .geometry import Geometry, gather_triangles
-from .prims import SORT_BLOCK_MIN, SORT_BLOCKS_MAX, exclusive_scan
+from .prims import exclusive_scan, sort_blocks
 
 NODE_DTYPE = np.dtype([("lo", "<f4", (3,)), ("first", "<u4"), ("hi", "<f4", (3,)), ("count", "<u4")])
 assert NODE_DTYPE.itemsize == 32
@@ -68,9 +68,7 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
 def _emit_range(geom, tree, bu, ks, timer):
     dev, n_raw = geom.dev, tree.n_raw
     # pair indices of the kept inner nodes: by decreasing height, ties by raw index
-    nblocks = min(SORT_BLOCKS_MAX, max(1, n_raw // SORT_BLOCK_MIN))
-    block = (n_raw + nblocks - 1) // nblocks
-    nblocks = (n_raw + block - 1) // block
+    block, nblocks = sort_blocks(n_raw)
     hist = dev.empty(4 * 256 * nblocks)
     dev.run(ks["height_histogram"], nblocks, bu.meta, n_raw, block, nblocks, hist, local=1,
             timer=timer, stage="finalize")
@@ -99,9 +97,7 @@ def _emit_breadth_first(geom, tree, bu, parent, ks, timer):
     fr = [dev.empty(4 * cap), dev.empty(4 * cap)]
     st = [dev.empty(4 * cap), dev.empty(4 * cap)]
     flags = dev.empty(4 * cap)
-    zero = np.zeros(1, np.uint32)
-    cl.enqueue_copy(dev.queue, fr[0], zero)
-    cl.enqueue_copy(dev.queue, st[0], zero)
+    dev.seed((fr[0], st[0]), (0, 0))
     base, nf, levels = 0, 1, 0
     while nf:
         dev.run(ks["emit_flags"], nf, fr[0], nf, bu.meta, flags, timer=timer, stage="finalize")

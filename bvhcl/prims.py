@@ -41,6 +41,14 @@ def _scan(dev, ks, buf, n, out, total, timer, stage):
             local=SCAN_WG, timer=timer, stage=stage)
 
 
+def sort_blocks(n: int) -> tuple[int, int]:
+    """(block, nblocks): n items cut into blocks of at least SORT_BLOCK_MIN for the
+    one-work-item-per-block sorts (radix_sort here, finalize.cl's height sort)."""
+    nblocks = min(SORT_BLOCKS_MAX, max(1, n // SORT_BLOCK_MIN))
+    block = (n + nblocks - 1) // nblocks
+    return block, (n + block - 1) // block
+
+
 def radix_sort(dev: Device, keys, values, n: int, key_bits: int = 32, timer: Timer | None = None,
                stage: str = "sort", key_dtype=np.uint32):
     """Stable LSD sort of n (key, uint32 value) pairs by the low `key_bits` bits of the
@@ -50,9 +58,7 @@ def radix_sort(dev: Device, keys, values, n: int, key_bits: int = 32, timer: Tim
     if n <= 1:
         return keys, values
     ks = dev.kernels("prims.cl", KEY_T="ulong" if key_dtype.itemsize == 8 else "uint")
-    nblocks = min(SORT_BLOCKS_MAX, max(1, n // SORT_BLOCK_MIN))
-    block = (n + nblocks - 1) // nblocks
-    nblocks = (n + block - 1) // block
+    block, nblocks = sort_blocks(n)
     hist = dev.empty(4 * 256 * nblocks)
     k2 = dev.empty(key_dtype.itemsize * n)
     v2 = dev.empty(4 * n)

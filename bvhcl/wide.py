@@ -89,8 +89,7 @@ def collapse(bvh, width: int = 8, method: str = "sah", device=None) -> "WideBVH"
     sel = dev.empty(4 * W * cap)
     n_inner = dev.empty(4 * cap)
     slot = dev.empty(4 * cap)
-    import pyopencl as cl
-    cl.enqueue_copy(dev.queue, fr[0], np.zeros(1, np.uint32))
+    dev.seed((fr[0],), (0,))
     base, nf, levels = 0, 1, 0
     while nf:
         dev.run(ks["wide_select"], nf, fr[0], nf, nb, choice, kint, sel, n_inner,

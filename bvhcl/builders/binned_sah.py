@@ -54,15 +54,6 @@ def check_bins(bins) -> int:
     return int(bins)
 
 
-def _seed_root(dev, bufs, n):
-    """(node, begin, end, 4th field) = (0, 0, n, 0) into the first slot of four list
-    buffers, as device-to-device copies from a buffer filled at creation: a host write
-    would wait for the queue (pyopencl's NannyEvent blocks when dropped), ~90 us a sync."""
-    src = dev.to_device(np.array([0, 0, n, 0], np.uint32))
-    for k, buf in enumerate(bufs):
-        cl.enqueue_copy(dev.queue, buf, src, byte_count=4, src_offset=4 * k)
-
-
 @register("binned_sah", "binned SAH per level (bins=32): the default, fast high-quality builder",
           bins=32)
 def build_binned_sah(geom, policy, cost, timer, bins=32):
@@ -99,12 +90,12 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
 
     if n > small_max:
         nf = 1
-        _seed_root(dev, f[0], n)
+        dev.seed(f[0], (0, 0, n, 0))
         cl.enqueue_copy(dev.queue, f_cb[0], cb_root, byte_count=32)
         ntask = _expand(dev, ks, f[0], 1, tasks, timer, ntask=-(-n // TASK_SIZE))
     else:
         nf = 0
-        _seed_root(dev, sm.bufs, n)
+        dev.seed(sm.bufs, (0, 0, n, 0))
         cl.enqueue_copy(dev.queue, sm.cb, cb_root, byte_count=32)
         n_small = 1
 

@@ -55,7 +55,7 @@ def build_ploc(geom, policy, cost, timer, radius=8, morton_bits=30):
     bu = BottomUp(dev, 2 * n - 1)
     rule = collapse_rule(policy, cost, True)
     dev.run(ks["ploc_init"], n, geom.boxes, order, n, raw, node[0], box[0], meta[0], state[0],
-            bu.box, bu.meta, rule[1], timer=timer, stage="ploc")
+            bu.box, bu.meta, float(cost.intersection_cost), timer=timer, stage="ploc")
     m, force = n, False
     while m > TAIL:
         cap = m                      # a bound on the live count for this batch

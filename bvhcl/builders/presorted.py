@@ -5,7 +5,6 @@ object median, sweep SAH): all nodes of a level are split by the same few launch
 the only host round trip per level is reading how many nodes split."""
 from __future__ import annotations
 
-import numpy as np
 import pyopencl as cl
 
 from ..device import Timer
@@ -48,8 +47,7 @@ def build_levels(geom: Geometry, order, choose, timer: Timer) -> RawTree:
     split_axis = dev.empty(4 * cap)
     split_pos = dev.empty(4 * cap)
     slot = dev.empty(4 * cap)
-    for buf, val in zip(f, (0, 0, n)):
-        cl.enqueue_copy(dev.queue, buf, np.array([val], np.uint32))
+    dev.seed(f, (0, 0, n))
     level = _Level(f[1], f[2], 1, order, split_axis, split_pos)
     nf, next_node = 1, 1
     depth = 0
