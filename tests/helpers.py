@@ -92,3 +92,12 @@ def check_build(bvh, mesh, n_random=4000, camera=48, brute=None, inward=False):
     make = rays.inward_rays if inward else rays.random_rays
     o, d = make(mesh, n_random, seed=1)
     check_rays(bvh, mesh, o, d, ref=ref, brute=brute)
+
+
+def handoff_paths(dev, monkeypatch):
+    """Yields twice with `dev` set to build first by its acq_rel hand-off path (CL3.0) and
+    then by the OpenCL 1.2 atomics path (kernels/handoff.h); programs are cached per
+    -cl-std, so each path compiles its own."""
+    for std in ("CL3.0", "CL1.2"):
+        monkeypatch.setattr(dev, "cl_std", std)
+        yield std

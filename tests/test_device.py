@@ -8,6 +8,8 @@ import pytest
 import bvhcl
 from bvhcl import scenes
 
+from helpers import handoff_paths
+
 
 def test_devices_cpu_first():
     devs = bvhcl.devices()
@@ -137,9 +139,7 @@ def test_handoff_paths_build_the_same_tree(method, monkeypatch):
     mesh = scenes.icosphere(4)
     dev = bvhcl.get_device()
     trees = []
-    for std in ("CL3.0", "CL1.2"):
-        monkeypatch.setattr(dev, "cl_std", std)
-        monkeypatch.setattr(dev, "_programs", {})
+    for _ in handoff_paths(dev, monkeypatch):
         b = bvhcl.build(mesh, method=method, device=dev)
         trees.append((b.nodes.tobytes(), b.prim_ids.tobytes(),
                       b.collapse(8).nodes.tobytes(), b.collapse(4, method="greedy").nodes.tobytes()))

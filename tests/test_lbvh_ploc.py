@@ -9,7 +9,7 @@ import bvhcl
 from bvhcl import geometry, scenes
 from bvhcl.device import Timer
 
-from helpers import check_build, check_contract
+from helpers import check_build, check_contract, handoff_paths
 
 METHODS = ["lbvh", "ploc"]
 
@@ -232,9 +232,7 @@ def test_apetrei_walk_equals_karras_and_finalize(bits, case, monkeypatch):
     rule = (1.0, 1.0, 1, 8, True)              # traversal, intersection cost, leaf sizes
     dev = bvhcl.get_device()
     n_raw = 2 * n - 1
-    for std in ("CL3.0", "CL1.2"):
-        monkeypatch.setattr(dev, "cl_std", std)
-        monkeypatch.setattr(dev, "_programs", {})
+    for std in handoff_paths(dev, monkeypatch):
         ks, fin = dev.kernels("lbvh.cl", MORTON_BITS=bits), dev.kernels("finalize.cl")
         cb, bb = dev.to_device(codes), dev.to_device(boxes)
         out = {}
@@ -269,9 +267,7 @@ def test_builder_bottom_up_equals_finalize(method, scene, monkeypatch):
             "icosphere": lambda: scenes.icosphere(4)}[scene]()
     policy, cost = LeafPolicy(2, 6), CostModel(1.5, 0.8)
     dev = bvhcl.get_device()
-    for std in ("CL3.0", "CL1.2"):
-        monkeypatch.setattr(dev, "cl_std", std)
-        monkeypatch.setattr(dev, "_programs", {})
+    for std in handoff_paths(dev, monkeypatch):
         geom = geometry.upload(dev, mesh, Timer())
         tree = BUILDERS[method].build(geom, policy, cost, Timer())
         n_raw, fin = tree.n_raw, dev.kernels("finalize.cl")
