@@ -16,6 +16,7 @@ from .device import Timer, get_device
 from .finalize import NODE_DTYPE, finalize
 from .geometry import upload
 from .mesh import Mesh, as_mesh
+from .synced import DeviceSyncedNodes
 
 FILE_FORMAT = "bvhcl-bvh"
 FILE_VERSION = 1
@@ -25,7 +26,7 @@ class InvalidBVH(Exception):
     """A tree breaks the node contract; the message names the first broken node."""
 
 
-class BVH:
+class BVH(DeviceSyncedNodes):
     """Binary BVH over a mesh. ``nodes`` (NODE_DTYPE) and ``prim_ids`` follow the data
     contract in DESIGN.md; ``timings`` holds per-stage device seconds (compile excluded,
     which is ``compile_seconds``)."""
@@ -48,7 +49,7 @@ class BVH:
         self._sah_at_build = None
 
     def __repr__(self):
-        return (f"<bvhcl.BVH {self.method}: {len(self.prim_ids)} prims, {len(self.nodes)} nodes, "
+        return (f"<bvhcl.BVH {self.method}: {len(self.prim_ids)} prims, {self.n_nodes} nodes, "
                 f"depth {self.depth}>")
 
     # --- device buffers ------------------------------------------------------------
@@ -68,6 +69,7 @@ class BVH:
         """Drops the tree's device copies (nodes, triangles, prim_ids; they return to the
         device's buffer pool, bvhcl.pool). The host arrays stay: the next query uploads
         them again."""
+        self.nodes                   # a refit's boxes back to the host first (synced.py)
         self._buffers = None
         st = getattr(self, "_refit_state", None)
         if st is not None:
@@ -80,7 +82,7 @@ class BVH:
         units of |direction|; tmin/tmax scalars or (n,) arrays; hits with tmin <= t < tmax.
         uv=False skips barycentrics (zeros); return_steps adds per-ray step counts."""
         dev, (nb, tb, pb) = self._device_buffers(device)
-        t, prim, u, v, steps = traverse.trace(dev, nb, len(self.nodes), tb, pb, self.depth,
+        t, prim, u, v, steps = traverse.trace(dev, nb, self.n_nodes, tb, pb, self.depth,
                                               origins, directions, tmin, tmax,
                                               want_uv=uv, count_steps=return_steps)
         return traverse.Hits(t, prim, u, v, steps)
@@ -88,7 +90,7 @@ class BVH:
     def occluded(self, origins, directions, tmin=0.0, tmax=np.inf, *, device=None) -> np.ndarray:
         """True where any triangle is hit with tmin <= t < tmax (stops at the first)."""
         dev, (nb, tb, pb) = self._device_buffers(device)
-        _, hit, _, _, _ = traverse.trace(dev, nb, len(self.nodes), tb, pb, self.depth,
+        _, hit, _, _, _ = traverse.trace(dev, nb, self.n_nodes, tb, pb, self.depth,
                                          origins, directions, tmin, tmax, any_hit=True)
         return hit.astype(bool)
 

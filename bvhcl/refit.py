@@ -1,16 +1,20 @@
 """Refit (kernels/refit.cl): new vertex positions for the same faces, the tree's topology
 kept and every box recomputed bottom-up on the device.
 
-The canonical layout puts every child after its parent, so the pass runs level by level
-from the deepest: one launch for the leaves (which also regather their triangles into
-the leaf-ordered array that traversal reads), then one launch per level of inner nodes.
-No atomics and no work-item waits on another; each node gets its exact float32 min/max
-from scratch, so the result passes validate() exactly like a fresh build, and a partial
-refit (``changed=``) writes the same bytes a full one would.
+A full refit of a binary tree is one launch (refit_walk): each leaf's work-item
+regathers its triangles into the leaf-ordered array that traversal reads, boxes the
+leaf, and climbs while it is the second child to arrive at the parent (a per-node visit
+counter; no work-item waits on another). A partial refit (``changed=``) and a wide
+tree's refit go level by level from the deepest (the canonical layout puts every child
+after its parent): one launch for the leaves, then one per level of inner nodes. Each
+node gets its exact float32 min/max from scratch, the same formula on every path, so
+the result passes validate() exactly like a fresh build, and a partial refit writes
+the same bytes a full one would.
 
-Per-tree bookkeeping (parents, depths, the level order, face -> leaf map, the faces on
-the device) is computed once on the first refit and cached on the tree; the topology
-never changes, so later frames only upload vertices and launch kernels."""
+Per-tree bookkeeping (parents, depths, the level order, face -> leaf map, the faces in
+leaf order on the device) is computed once on the first refit and cached on the tree;
+the topology never changes, so later frames only hand over vertices and launch
+kernels."""
 from __future__ import annotations
 
 import time
@@ -50,9 +54,6 @@ class _RefitState:
         leaves = np.flatnonzero(~inner)
         # leaves in primitive-slot order: the triangle writes then stream through memory
         self.leaves = leaves[np.argsort(first[leaves], kind="stable")].astype(np.uint32)
-        # inner nodes deepest level first; (begin, n) per level
-        order = ii[np.argsort(-self.depth[ii], kind="stable")]
-        self.inner_order, self.inner_plan = _pack(order, _plan(_levels(self.depth[order])))
         # face -> leaf holding it
         F = len(bvh.prim_ids)
         self.slot_of_face = np.empty(F, np.int64)
@@ -67,13 +68,15 @@ class _RefitState:
         self.last_seconds = {}
 
     def device_lists(self, dev):
-        """Faces, the full refit's lists, on `dev` (uploaded once)."""
+        """Faces in leaf order, the leaves, parents and the walk's visit counters (all
+        zero between refits), on `dev` (uploaded once)."""
         if self._dev is not dev:
-            self.faces_buf = dev.to_device(self.faces)
+            self.faces_buf = _slot_faces(dev, self.faces, self.prim_ids)
             self.leaves_buf = dev.to_device(self.leaves)
-            self.inner_buf = dev.to_device(self.inner_order)
+            self.parent_buf = dev.to_device(self.parent.astype(np.uint32))   # root: -1 -> INVALID
+            self.visits_buf = dev.zeros(4 * self.n_nodes)
             self._dev = dev
-        return self.faces_buf, self.leaves_buf, self.inner_buf
+        return self.faces_buf, self.leaves_buf
 
     def scratch(self):
         if getattr(self, "_scratch", None) is None:
@@ -81,7 +84,13 @@ class _RefitState:
         return self._scratch
 
     def matches(self, bvh) -> bool:
-        return self.prim_ids is bvh.prim_ids and self.n_nodes == len(bvh.nodes)
+        return self.prim_ids is bvh.prim_ids and self.n_nodes == bvh.n_nodes
+
+
+def _slot_faces(dev, faces, prim_ids):
+    """faces[prim_ids] on `dev`: slot s's face is row s, so the leaf gather reads faces
+    in order instead of through prim_ids at random (1.3M faces: ~20% faster)."""
+    return dev.to_device(np.ascontiguousarray(faces[prim_ids], dtype=np.uint32))
 
 
 def _levels(sorted_depths):
@@ -210,6 +219,13 @@ def changed_faces(mesh: Mesh, vertices) -> np.ndarray:
     return np.flatnonzero(moved[mesh.faces].any(axis=1))
 
 
+def _same_positions(a: np.ndarray, b: np.ndarray, head: int = 1 << 14) -> bool:
+    """a == b everywhere. A moving frame usually differs within its first rows, so
+    those are compared first: the full pass (~1 ms per million vertices) only runs
+    for frames that are, or nearly are, unchanged."""
+    return bool(np.array_equal(a[:head], b[:head]) and np.array_equal(a[head:], b[head:]))
+
+
 def _with_vertices(mesh: Mesh, v32: np.ndarray) -> Mesh:
     """A Mesh sharing `mesh`'s (already validated) faces, without re-checking them."""
     m = Mesh.__new__(Mesh)
@@ -219,7 +235,8 @@ def _with_vertices(mesh: Mesh, v32: np.ndarray) -> Mesh:
 
 def refit(bvh, vertices, changed=None):
     """Moves the tree's mesh to `vertices` ((V, 3), same V and faces) and updates every
-    box bottom-up: bvh.nodes (in place), the device node and triangle buffers, and
+    box bottom-up: the device node and triangle buffers, bvh.nodes (in place; after a
+    full refit it is read back from the device on first access, bvhcl.synced), and
     bvh.mesh (a new Mesh holding a copy of `vertices`).
 
     changed: None (refit everything), or the faces whose vertices moved (indices or a
@@ -239,26 +256,22 @@ def refit(bvh, vertices, changed=None):
         return bvh
     st = _state(bvh)
     v32 = check_vertices(mesh, vertices, st.used)
-    if faces_changed is None and np.array_equal(v32, mesh.vertices):
+    if faces_changed is None and _same_positions(v32, mesh.vertices):
         return bvh                                  # identical frame: one compare, no kernels
     bvh.sah_at_build                                # pin the build-time SAH before boxes move
     t0 = time.perf_counter()
     dev, bufs = bvh._device_buffers()
     tris_buf = _own_tris(bvh, st, dev, bufs)
-    nodes_buf, _, prims_buf = bvh._buffers
+    nodes_buf = bvh._buffers[0]
     ks = dev.kernels("refit.cl")
-    faces_buf, leaves_buf, inner_buf = st.device_lists(dev)
+    faces_buf, leaves_buf = st.device_lists(dev)
     vbuf = dev.read_only(v32)      # CPU: read in place, no 8 MB copy a frame
     timer = Timer()
     if faces_changed is None:
-        dev.run(ks["refit_leaves"], len(st.leaves), leaves_buf, 0, len(st.leaves), vbuf, faces_buf,
-                prims_buf, nodes_buf, tris_buf, 0, nodes_buf, local=LOCAL, timer=timer,
-                stage="leaves")
-        _run_inner(dev, ks, st.inner_plan, inner_buf, nodes_buf, 0, nodes_buf, timer)
-        nodes = bvh.nodes
-        if not (nodes.flags.writeable and nodes.flags.c_contiguous):
-            nodes = np.empty(st.n_nodes, NODE_DTYPE)
-        cl.enqueue_copy(dev.queue, nodes, nodes_buf)
+        dev.run(ks["refit_walk"], len(st.leaves), leaves_buf, len(st.leaves), vbuf, faces_buf,
+                st.parent_buf, st.visits_buf, nodes_buf, tris_buf, local=LOCAL, timer=timer,
+                stage="walk")
+        bvh._nodes_updated_on_device()   # read back only when someone looks (synced.py)
     else:
         dirty = _dirty_nodes(st, faces_changed)
         leaves = dirty[~st.inner[dirty]]
@@ -270,13 +283,12 @@ def refit(bvh, vertices, changed=None):
         list_buf = dev.upload(packed)
         out_buf = dev.empty(32 * len(order))
         dev.run(ks["refit_leaves"], len(leaves), list_buf, 0, len(leaves), vbuf, faces_buf,
-                prims_buf, nodes_buf, tris_buf, 1, out_buf, local=LOCAL, timer=timer,
-                stage="leaves")
+                nodes_buf, tris_buf, 1, out_buf, local=LOCAL, timer=timer, stage="leaves")
         _run_inner(dev, ks, plan, list_buf, nodes_buf, 1, out_buf, timer)
         out = dev.read(out_buf, NODE_DTYPE, len(order))
         nodes = bvh.nodes if bvh.nodes.flags.writeable else bvh.nodes.copy()
         _scatter_rows(nodes, order, out)
-    bvh.nodes = nodes
+        bvh.nodes = nodes
     bvh.mesh = _with_vertices(mesh, v32)
     st.last_seconds = timer.seconds()
     st.last_seconds["wall"] = time.perf_counter() - t0
@@ -359,7 +371,7 @@ class _WideRefitState:
 
     def device_lists(self, dev):
         if self._dev is not dev:
-            self.faces_buf = dev.to_device(self.faces)
+            self.faces_buf = _slot_faces(dev, self.faces, self.prim_ids)
             self.order_buf = dev.to_device(self.order)
             self._dev = dev
         return self.faces_buf, self.order_buf
@@ -399,21 +411,18 @@ def refit_wide(wide, vertices, changed=None):
     t0 = time.perf_counter()
     dev, bufs = wide._device_buffers()
     tris_buf = _own_tris(wide, st, dev, bufs)
-    nodes_buf, _, prims_buf = wide._buffers
+    nodes_buf = wide._buffers[0]
     W = wide.width
     k = dev.kernels("refit.cl", WIDTH=W)["refit_wide"]
     faces_buf, order_buf = st.device_lists(dev)
     vbuf = dev.read_only(v32)      # CPU: read in place, no 8 MB copy a frame
     timer = Timer()
-    dt = wide.nodes.dtype
+    dt = wide._nodes.dtype            # (not .nodes: that would read a stale copy back)
     if faces_changed is None:
         for begin, n in st.levels:
-            dev.run(k, n, order_buf, begin, n, vbuf, faces_buf, prims_buf, nodes_buf, tris_buf,
+            dev.run(k, n, order_buf, begin, n, vbuf, faces_buf, nodes_buf, tris_buf,
                     0, nodes_buf, local=LOCAL, timer=timer, stage="refit")
-        nodes = wide.nodes
-        if not (nodes.flags.writeable and nodes.flags.c_contiguous):
-            nodes = np.empty(st.n_nodes, dt)
-        cl.enqueue_copy(dev.queue, nodes, nodes_buf)
+        wide._nodes_updated_on_device()  # read back only when someone looks (synced.py)
     else:
         dirty = _mark_ancestors(st.parent, st.owner_of_slot[st.slot_of_face[faces_changed]],
                                 st.n_nodes, st.scratch())
@@ -421,12 +430,12 @@ def refit_wide(wide, vertices, changed=None):
         list_buf = dev.upload(order.astype(np.uint32))
         out_buf = dev.empty(dt.itemsize * len(order))
         for begin, n in _levels(st.depth[order]):
-            dev.run(k, n, list_buf, begin, n, vbuf, faces_buf, prims_buf, nodes_buf, tris_buf,
+            dev.run(k, n, list_buf, begin, n, vbuf, faces_buf, nodes_buf, tris_buf,
                     1, out_buf, local=LOCAL, timer=timer, stage="refit")
         out = dev.read(out_buf, dt, len(order))
         nodes = wide.nodes if wide.nodes.flags.writeable else wide.nodes.copy()
         _scatter_rows(nodes, order, out)
-    wide.nodes = nodes
+        wide.nodes = nodes
     wide.mesh = _with_vertices(mesh, v32)
     st.last_seconds = timer.seconds()
     st.last_seconds["wall"] = time.perf_counter() - t0

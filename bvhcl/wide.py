@@ -22,6 +22,7 @@ from .builders import LeafPolicy
 from .cost import CostModel, box_areas
 from .device import Timer, get_device
 from .mesh import Mesh
+from .synced import DeviceSyncedNodes
 from .prims import exclusive_scan
 from .traverse import (Hits, check_rays, miss_results, query_defines, ray_buffers,
                        read_results, result_buffers)
@@ -110,7 +111,7 @@ def collapse(bvh, width: int = 8, method: str = "sah", device=None) -> "WideBVH"
 
 
 # --- the wide tree -----------------------------------------------------------------
-class WideBVH:
+class WideBVH(DeviceSyncedNodes):
     """Wide BVH: ``nodes`` (wide_dtype(width)) and ``prim_ids`` (the binary tree's)
     per the data contract in DESIGN.md; same queries as BVH."""
 
@@ -136,7 +137,7 @@ class WideBVH:
 
     def __repr__(self):
         return (f"<bvhcl.WideBVH{self.width} {self.method} from {self.source_method}: "
-                f"{len(self.prim_ids)} prims, {len(self.nodes)} nodes, depth {self.depth}>")
+                f"{len(self.prim_ids)} prims, {self.n_nodes} nodes, depth {self.depth}>")
 
     def _device_buffers(self, device=None):
         dev = get_device(device) if device is not None else (self._device or get_device())
@@ -159,12 +160,6 @@ class WideBVH:
             self._tri8_key = (self.mesh, self._buffers)
         return self._tri8
 
-    def _invalidate_device(self):
-        """Drops the device copies (nodes, triangles, tri8 blocks): call after changing
-        nodes or mesh vertices in place (refit); the next query uploads them again."""
-        self._buffers = None
-        self._tri8 = None
-
     def _leaf_triangles(self):
         if len(self.prim_ids) == 0:
             return np.zeros((0, 3, 3), np.float32)
@@ -178,7 +173,7 @@ class WideBVH:
         dev, bufs = self._device_buffers(device)
         bufs = bufs + (self._tri8_buffer(dev),)
         ks = []
-        t, prim, u, v, steps = trace_wide(dev, bufs, len(self.nodes), self.width, self.depth,
+        t, prim, u, v, steps = trace_wide(dev, bufs, self.n_nodes, self.width, self.depth,
                                           origins, directions, tmin, tmax, want_uv=uv,
                                           count_steps=return_steps, local=local_size,
                                           kernel_seconds=ks)
@@ -191,7 +186,7 @@ class WideBVH:
         dev, bufs = self._device_buffers(device)
         bufs = bufs + (self._tri8_buffer(dev),)
         ks = []
-        _, hit, _, _, _ = trace_wide(dev, bufs, len(self.nodes), self.width, self.depth,
+        _, hit, _, _, _ = trace_wide(dev, bufs, self.n_nodes, self.width, self.depth,
                                      origins, directions, tmin, tmax, any_hit=True,
                                      local=local_size, kernel_seconds=ks)
         self.last_kernel_seconds = ks[0] if ks else 0.0

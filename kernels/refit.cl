@@ -1,14 +1,19 @@
-/* Refit: new vertex positions, same topology. The host launches refit_leaves once over
- * the leaves to update, then refit_inner once per tree level, deepest first; in the
- * canonical layout a level only reads the level below it, so no work-item ever waits
- * on another. Every node is recomputed from scratch by the same formula, so a partial
- * refit writes exactly the bytes a full one does. */
+/* Refit: new vertex positions, same topology. A full refit is one launch of refit_walk:
+ * each leaf's work-item updates its leaf, then climbs while it is the second child to
+ * arrive at the parent (handoff.h), so no work-item ever waits on another. A partial
+ * refit launches refit_leaves over the changed leaves, then refit_inner once per level
+ * of their ancestors, deepest first (in the canonical layout a level only reads the
+ * level below it). Every node is recomputed from scratch by the same formula, the
+ * children's boxes taken left then right, so a partial refit writes exactly the bytes
+ * a full one does. Triangles are read through the faces in leaf order (faces[prim_ids],
+ * kept by the host): one sequential read per slot instead of a random one. */
 #include "bvh.h"
+#include "handoff.h"
 
 /* Leaves up to this size run a fixed-trip loop, which PoCL vectorises across
  * work-items (~10% faster than a loop bounded by each leaf's count); larger ones
  * finish in a tail loop. */
-#define LEAF_UNROLL 8
+#define LEAF_UNROLL 4
 
 inline void store_box(global Node *nd, float4 lo, float4 hi)
 {
@@ -28,16 +33,18 @@ inline void refit_inner_node(global float4 *n4, uint k)
     n4[2 * k + 1] = (float4)(hi.xyz, b.w);
 }
 
-/* Face in slot s: corners into tris[3s .. 3s+2] (the layout of gather_triangles, which
- * traversal reads) and into the running box. */
-inline void gather_slot(uint s, global const float *vertices, global const uint *faces,
-                        global const uint *prim_ids, global float4 *tris,
-                        float4 *lo, float4 *hi)
+/* The face in slot s (slot_faces = faces in leaf order): corners into tris[3s .. 3s+2]
+ * (the layout of gather_triangles, which traversal reads) and into the running box. */
+inline void gather_slot(uint s, global const float *vertices, global const uint *slot_faces,
+                        global float4 *tris, float4 *lo, float4 *hi)
 {
-    uint3 f = vload3(prim_ids[s], faces);
-    float4 a = (float4)(vload3(f.x, vertices), 0.0f);
-    float4 b = (float4)(vload3(f.y, vertices), 0.0f);
-    float4 c = (float4)(vload3(f.z, vertices), 0.0f);
+    global const uint *f = slot_faces + 3 * (size_t)s;
+    global const float *pa = vertices + 3 * (size_t)f[0];
+    global const float *pb = vertices + 3 * (size_t)f[1];
+    global const float *pc = vertices + 3 * (size_t)f[2];
+    float4 a = (float4)(pa[0], pa[1], pa[2], 0.0f);
+    float4 b = (float4)(pb[0], pb[1], pb[2], 0.0f);
+    float4 c = (float4)(pc[0], pc[1], pc[2], 0.0f);
     tris[3 * s + 0] = a;
     tris[3 * s + 1] = b;
     tris[3 * s + 2] = c;
@@ -48,22 +55,66 @@ inline void gather_slot(uint s, global const float *vertices, global const uint 
 /* Leaves list[begin + i]: regather their faces and take the exact min/max of the
  * corners. With copy_out, the updated node also goes to out[begin + i] (compact
  * read-back for partial refits). */
+/* The box of the leaf holding slots [first, first + count), regathering their
+ * triangles. */
+inline void leaf_box(uint first, uint count, global const float *vertices,
+                     global const uint *slot_faces, global float4 *tris, float4 *lo, float4 *hi)
+{
+    *lo = (float4)(INFINITY);
+    *hi = (float4)(-INFINITY);
+    for (uint j = 0; j < LEAF_UNROLL; ++j)
+        if (j < count) gather_slot(first + j, vertices, slot_faces, tris, lo, hi);
+    for (uint j = LEAF_UNROLL; j < count; ++j)
+        gather_slot(first + j, vertices, slot_faces, tris, lo, hi);
+}
+
 kernel void refit_leaves(global const uint *list, uint begin, uint n,
-                         global const float *vertices, global const uint *faces,
-                         global const uint *prim_ids, global Node *nodes,
-                         global float4 *tris, uint copy_out, global Node *out)
+                         global const float *vertices, global const uint *slot_faces,
+                         global Node *nodes, global float4 *tris, uint copy_out,
+                         global Node *out)
 {
     uint i = get_global_id(0);
     if (i >= n) return;
-    global Node *nd = nodes + list[begin + i];
-    uint first = nd->first, count = nd->count;
-    float4 lo = (float4)(INFINITY), hi = (float4)(-INFINITY);
-    for (uint k = 0; k < LEAF_UNROLL; ++k)
-        if (k < count) gather_slot(first + k, vertices, faces, prim_ids, tris, &lo, &hi);
-    for (uint k = LEAF_UNROLL; k < count; ++k)
-        gather_slot(first + k, vertices, faces, prim_ids, tris, &lo, &hi);
-    store_box(nd, lo, hi);
-    if (copy_out) out[begin + i] = *nd;
+    uint k = list[begin + i];
+    float4 lo, hi;
+    leaf_box(nodes[k].first, nodes[k].count, vertices, slot_faces, tris, &lo, &hi);
+    store_box(nodes + k, lo, hi);
+    if (copy_out) out[begin + i] = nodes[k];
+}
+
+/* Full refit in one launch: leaves[i]'s work-item updates that leaf, then walks up
+ * (parent[]: INVALID_INDEX at the root); at each parent the first child to arrive
+ * stops and the second computes the parent from both children, left then right (the
+ * boxes refit_inner_node makes). Nodes pass between work-items, so every node access
+ * here goes through handoff.h (the w lanes, first and count, are written back as they
+ * were: under OpenCL 1.2 a plain read of them would race the parent's atomic read). Each
+ * second arriver sets the counter back to 0 (nobody else touches it in this launch),
+ * so visits[] is all zero before every walk. */
+kernel void refit_walk(global const uint *leaves, uint n, global const float *vertices,
+                       global const uint *slot_faces, global const uint *parent,
+                       global uint *visits, global float4 *n4, global float4 *tris)
+{
+    uint i = get_global_id(0);
+    if (i >= n) return;
+    uint k = leaves[i];
+    float4 a = handoff_load_float4(n4 + 2 * k), b = handoff_load_float4(n4 + 2 * k + 1);
+    float4 lo, hi;
+    leaf_box(as_uint(a.w), as_uint(b.w), vertices, slot_faces, tris, &lo, &hi);
+    handoff_store_float4(n4 + 2 * k, (float4)(lo.xyz, a.w));
+    handoff_store_float4(n4 + 2 * k + 1, (float4)(hi.xyz, b.w));
+    for (uint p = parent[k]; p != INVALID_INDEX; p = parent[p]) {
+        if (handoff_arrive(visits + p) == 0u) return;    /* the sibling is not done yet */
+        handoff_store_uint(visits + p, 0u);
+        a = handoff_load_float4(n4 + 2 * p);
+        b = handoff_load_float4(n4 + 2 * p + 1);
+        uint c = as_uint(a.w);
+        float4 l0 = handoff_load_float4(n4 + 2 * c), l1 = handoff_load_float4(n4 + 2 * c + 1);
+        float4 r0 = handoff_load_float4(n4 + 2 * c + 2), r1 = handoff_load_float4(n4 + 2 * c + 3);
+        lo = vmin4(l0, r0);
+        hi = vmax4(l1, r1);
+        handoff_store_float4(n4 + 2 * p, (float4)(lo.xyz, a.w));
+        handoff_store_float4(n4 + 2 * p + 1, (float4)(hi.xyz, b.w));
+    }
 }
 
 /* Inner nodes list[begin + i], all on one level: the union of the two child boxes. */
@@ -108,8 +159,8 @@ kernel void refit_inner_run(global const uint *list, uint levels_at, uint n_leve
 #define WORDS (8 * WIDTH)
 
 kernel void refit_wide(global const uint *list, uint begin, uint n,
-                       global const float *vertices, global const uint *faces,
-                       global const uint *prim_ids, global float *wnodes,
+                       global const float *vertices, global const uint *slot_faces,
+                       global float *wnodes,
                        global float4 *tris, uint copy_out, global float *out)
 {
     uint i = get_global_id(0);
@@ -123,7 +174,7 @@ kernel void refit_wide(global const uint *list, uint begin, uint n,
         float4 lo = (float4)(INFINITY), hi = (float4)(-INFINITY);
         if (cnt > 0) {
             for (uint s = c; s < c + cnt; ++s)
-                gather_slot(s, vertices, faces, prim_ids, tris, &lo, &hi);
+                gather_slot(s, vertices, slot_faces, tris, &lo, &hi);
         } else {
             global const float *cn = wnodes + (size_t)c * WORDS;
             global const uint *cc = (global const uint *)(cn + 6 * WIDTH);

@@ -3,6 +3,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 import bvhcl
@@ -109,7 +110,6 @@ def test_opencl_c_std_follows_device_atomics():
 def test_handoff_path_is_the_one_the_std_promises(monkeypatch):
     """The acq_rel path (HANDOFF_ACQ_REL) compiles in under CL3.0 on PoCL, the atomics
     path under CL1.2: otherwise the two-path tests would compare a path with itself."""
-    import numpy as np
     import pyopencl as cl
     from bvhcl.device import load_source
     dev = bvhcl.get_device()
@@ -135,12 +135,15 @@ kernel void which_path(global uint *out)
 @pytest.mark.parametrize("method", ["lbvh", "ploc", "binned_sah"])
 def test_handoff_paths_build_the_same_tree(method, monkeypatch):
     """The OpenCL 1.2 hand-off (atomics on the exchanged data, as Oclgrind runs it) and
-    the acq_rel one give the same binary and wide trees on the same device."""
+    the acq_rel one give the same binary and wide trees on the same device, and the
+    same boxes after a full refit (refit_walk)."""
     mesh = scenes.icosphere(4)
+    moved = mesh.vertices * np.float32(1.5) + np.sin(mesh.vertices[:, ::-1] * 7).astype(np.float32)
     dev = bvhcl.get_device()
     trees = []
     for _ in handoff_paths(dev, monkeypatch):
         b = bvhcl.build(mesh, method=method, device=dev)
         trees.append((b.nodes.tobytes(), b.prim_ids.tobytes(),
-                      b.collapse(8).nodes.tobytes(), b.collapse(4, method="greedy").nodes.tobytes()))
+                      b.collapse(8).nodes.tobytes(), b.collapse(4, method="greedy").nodes.tobytes(),
+                      b.refit(moved).nodes.tobytes()))
     assert trees[0] == trees[1]

@@ -72,6 +72,32 @@ def test_refit_back_to_rest_equals_build(method):
     assert bvh.degradation == pytest.approx(1.0)
 
 
+@pytest.mark.parametrize("wide", [False, True])
+def test_refitted_nodes_reach_the_host(wide):
+    """A full refit leaves its boxes on the device (bvhcl.synced): reading nodes, dropping
+    the device buffers and moving to another device all see the refitted boxes."""
+    mesh = scenes.icosphere(3)
+    poses = [mesh.vertices * np.float32(s) + np.float32(0.5) for s in (2.0, 1.5, 3.0)]
+    ref, tree = bvhcl.build(mesh, method="lbvh"), bvhcl.build(mesh, method="lbvh")
+    if wide:
+        ref, tree = ref.collapse(8), tree.collapse(8)
+    for k, v in enumerate(poses):
+        want = ref.refit(v).nodes.copy()
+        tree.refit(v)
+        assert tree._nodes_stale and tree.n_nodes == len(want)
+        if k == 1 and not wide:
+            tree._release_device_buffers()
+            assert not tree._nodes_stale
+        if k == 2:                    # the next query's device takes the refitted boxes
+            others = [d for d in bvhcl.devices() if d is not tree._device and not d.is_oclgrind]
+            if others:
+                o = np.full((1, 3), 0.5, np.float32)
+                hit = tree.intersect(o, np.ones((1, 3), np.float32), device=others[0])
+                assert hit.prim[0] >= 0 and not tree._nodes_stale
+        assert tree.nodes.tobytes() == want.tobytes()
+        tree.validate()
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_partial_refit_equals_full(method):
     mesh = scenes.icosphere(4)
@@ -291,19 +317,23 @@ def test_refit_kernels_clean_under_oclgrind():
 
 @pytest.mark.parametrize("small_level", [0, 16])
 def test_launch_plans_agree(small_level, monkeypatch):
-    """Per-level launches, single-work-group runs of small levels, and mixes of the two
-    write the same nodes (full and partial refits)."""
+    """The full refit's one-launch walk, and the partial refit's per-level launches,
+    single-work-group runs of small levels and mixes of the two, write the same nodes
+    (a partial refit over every face runs the level path over the whole tree)."""
     from bvhcl import refit as refit_module
     mesh = scenes.icosphere(4)
     v = mesh.vertices * np.float32(1.2)
     v[:300] += 0.03
     faces = changed_faces(mesh, v)
-    want_full = bvhcl.build(mesh, method="lbvh" if "lbvh" in METHODS else METHODS[0]).refit(v)
-    want_part = bvhcl.build(mesh, method=want_full.method).refit(v, changed=faces)
+    method = "lbvh" if "lbvh" in METHODS else METHODS[0]
+    want = bvhcl.build(mesh, method=method).refit(v)
     monkeypatch.setattr(refit_module, "SMALL_LEVEL", small_level)
-    full = bvhcl.build(mesh, method=want_full.method).refit(v)
-    part = bvhcl.build(mesh, method=want_full.method).refit(v, changed=faces)
-    kinds = {item[0] for item in full._refit_state.inner_plan}
+    every = bvhcl.build(mesh, method=method).refit(v, changed=np.arange(mesh.n_faces))
+    part = bvhcl.build(mesh, method=method).refit(v, changed=faces)
+    st = every._refit_state
+    inner = np.flatnonzero(st.inner)
+    depths = np.sort(st.depth[inner])[::-1]
+    kinds = {item[0] for item in refit_module._plan(refit_module._levels(depths))}
     assert "level" in kinds and (small_level == 0) == ("run" not in kinds)
-    assert full.nodes.tobytes() == want_full.nodes.tobytes()
-    assert part.nodes.tobytes() == want_part.nodes.tobytes() == want_full.nodes.tobytes()
+    assert every.nodes.tobytes() == want.nodes.tobytes()
+    assert part.nodes.tobytes() == want.nodes.tobytes()
