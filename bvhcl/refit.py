@@ -410,6 +410,7 @@ def refit_wide(wide, vertices, changed=None):
     v32 = check_vertices(mesh, vertices, st.used)
     t0 = time.perf_counter()
     dev, bufs = wide._device_buffers()
+    tri8_buf = wide._tri8_buffer(dev)   # updated in place with tris (no host rebuild)
     tris_buf = _own_tris(wide, st, dev, bufs)
     nodes_buf = wide._buffers[0]
     W = wide.width
@@ -420,7 +421,7 @@ def refit_wide(wide, vertices, changed=None):
     dt = wide._nodes.dtype            # (not .nodes: that would read a stale copy back)
     if faces_changed is None:
         for begin, n in st.levels:
-            dev.run(k, n, order_buf, begin, n, vbuf, faces_buf, nodes_buf, tris_buf,
+            dev.run(k, n, order_buf, begin, n, vbuf, faces_buf, nodes_buf, tris_buf, tri8_buf,
                     0, nodes_buf, local=LOCAL, timer=timer, stage="refit")
         wide._nodes_updated_on_device()  # read back only when someone looks (synced.py)
     else:
@@ -430,13 +431,14 @@ def refit_wide(wide, vertices, changed=None):
         list_buf = dev.upload(order.astype(np.uint32))
         out_buf = dev.empty(dt.itemsize * len(order))
         for begin, n in _levels(st.depth[order]):
-            dev.run(k, n, list_buf, begin, n, vbuf, faces_buf, nodes_buf, tris_buf,
+            dev.run(k, n, list_buf, begin, n, vbuf, faces_buf, nodes_buf, tris_buf, tri8_buf,
                     1, out_buf, local=LOCAL, timer=timer, stage="refit")
         out = dev.read(out_buf, dt, len(order))
         nodes = wide.nodes if wide.nodes.flags.writeable else wide.nodes.copy()
         _scatter_rows(nodes, order, out)
         wide.nodes = nodes
     wide.mesh = _with_vertices(mesh, v32)
+    wide._tri8_key = (wide.mesh, wide._buffers)   # the blocks match the new mesh
     st.last_seconds = timer.seconds()
     st.last_seconds["wall"] = time.perf_counter() - t0
     return wide

@@ -7,6 +7,7 @@ import pytest
 import bvhcl
 from bvhcl import animation, rays, scenes
 from bvhcl.refit import changed_faces
+from bvhcl.wide import tri_blocks
 from bvhcl.reference import EmbreeReference, compare_hits
 
 from helpers import check_build
@@ -262,8 +263,14 @@ def test_wide_refit(method, width):
     v2[:40] += 0.05
     full = bvhcl.build(anim.mesh, method=method).collapse(width).refit(v2)
     part = bvhcl.build(anim.mesh, method=method).collapse(width)
+    part.intersect(*rays.camera_rays(anim.mesh, 4, 4))   # its tri8 blocks exist before the refit
     part.refit(v2, changed=changed_faces(anim.mesh, v2))
     assert part.nodes.tobytes() == full.nodes.tobytes()
+    for t in (part, full):       # the refit rewrote the wide traversal's blocks on the device
+        dev = t._device
+        assert t._tri8_key == (t.mesh, t._buffers)          # no host rebuild pending
+        got = dev.read(t._tri8, np.float32, len(tri_blocks(t._leaf_triangles()).ravel()))
+        assert got.tobytes() == tri_blocks(t._leaf_triangles()).tobytes()
     assert wide.refit(anim.mesh.vertices).nodes.tobytes() == bvh.collapse(width).nodes.tobytes()
     with pytest.raises(ValueError, match="vertices"):
         wide.refit(v[:-1])
