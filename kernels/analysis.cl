@@ -9,8 +9,9 @@ kernel void degenerate_flags(global const float *vertices, global const uint *fa
 {
     uint i = get_global_id(0);
     if (i >= n) return;
-    uint3 f = vload3(i, faces);
-    float3 a = vload3(f.x, vertices), b = vload3(f.y, vertices), c = vload3(f.z, vertices);
+    uint3 f = load_face(faces, i);
+    float3 a = load_point(vertices, f.x).xyz, b = load_point(vertices, f.y).xyz;
+    float3 c = load_point(vertices, f.z).xyz;
     float3 e1 = b - a, e2 = c - a;
     float3 n3 = (float3)(e1.y * e2.z - e1.z * e2.y, e1.z * e2.x - e1.x * e2.z,
                          e1.x * e2.y - e1.y * e2.x);

@@ -20,6 +20,21 @@ typedef struct { float4 lo; float4 hi; } Box;
 inline float4 vmin4(float4 a, float4 b) { return a < b ? a : b; }
 inline float4 vmax4(float4 a, float4 b) { return a > b ? a : b; }
 
+/* Element i of a packed 3-vector array (vertices, faces, ray origins) by scalar loads:
+ * PoCL 3.0 emits vload3 as an out-of-line call too (the refit gather ran ~20% faster
+ * without it). */
+inline float4 load_point(global const float *p, uint i)
+{
+    p += 3 * (size_t)i;
+    return (float4)(p[0], p[1], p[2], 0.0f);
+}
+
+inline uint3 load_face(global const uint *f, uint i)
+{
+    f += 3 * (size_t)i;
+    return (uint3)(f[0], f[1], f[2]);
+}
+
 inline float box_area(float4 lo, float4 hi)
 {
     float4 d = hi - lo;

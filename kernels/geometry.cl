@@ -6,10 +6,8 @@ kernel void prim_bounds(global const float *vertices, global const uint *faces, 
 {
     uint i = get_global_id(0);
     if (i >= n) return;
-    uint3 f = vload3(i, faces);
-    float4 a = (float4)(vload3(f.x, vertices), 0.0f);
-    float4 b = (float4)(vload3(f.y, vertices), 0.0f);
-    float4 c = (float4)(vload3(f.z, vertices), 0.0f);
+    uint3 f = load_face(faces, i);
+    float4 a = load_point(vertices, f.x), b = load_point(vertices, f.y), c = load_point(vertices, f.z);
     Box box;
     box.lo = vmin4(vmin4(a, b), c);
     box.hi = vmax4(vmax4(a, b), c);
@@ -57,10 +55,10 @@ kernel void gather_triangles(global const float *vertices, global const uint *fa
 {
     uint k = get_global_id(0);
     if (k >= n) return;
-    uint3 f = vload3(prim_order[k], faces);
-    tris[3 * k + 0] = (float4)(vload3(f.x, vertices), 0.0f);
-    tris[3 * k + 1] = (float4)(vload3(f.y, vertices), 0.0f);
-    tris[3 * k + 2] = (float4)(vload3(f.z, vertices), 0.0f);
+    uint3 f = load_face(faces, prim_order[k]);
+    tris[3 * k + 0] = load_point(vertices, f.x);
+    tris[3 * k + 1] = load_point(vertices, f.y);
+    tris[3 * k + 2] = load_point(vertices, f.z);
 }
 
 /* ---- Morton codes ---------------------------------------------------------------

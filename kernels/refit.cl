@@ -41,13 +41,8 @@ inline void refit_inner_node(global float4 *n4, uint k)
 inline void gather_slot(uint s, global const float *vertices, global const uint *slot_faces,
                         global float4 *tris, float4 *lo, float4 *hi, global float *tri8)
 {
-    global const uint *f = slot_faces + 3 * (size_t)s;
-    global const float *pa = vertices + 3 * (size_t)f[0];
-    global const float *pb = vertices + 3 * (size_t)f[1];
-    global const float *pc = vertices + 3 * (size_t)f[2];
-    float4 a = (float4)(pa[0], pa[1], pa[2], 0.0f);
-    float4 b = (float4)(pb[0], pb[1], pb[2], 0.0f);
-    float4 c = (float4)(pc[0], pc[1], pc[2], 0.0f);
+    uint3 f = load_face(slot_faces, s);
+    float4 a = load_point(vertices, f.x), b = load_point(vertices, f.y), c = load_point(vertices, f.z);
     tris[3 * s + 0] = a;
     tris[3 * s + 1] = b;
     tris[3 * s + 2] = c;

@@ -18,8 +18,8 @@ kernel void trace(global const float4 *nodes4, uint n_nodes, global const float 
 {
     uint i = get_global_id(0);
     if (i >= n_rays) return;
-    float3 o = vload3(i, origins);
-    float3 d = vload3(i, directions);
+    float3 o = load_point(origins, i).xyz;
+    float3 d = load_point(directions, i).xyz;
     float tmin = tmin_arr ? tmin_arr[i] : tmin_s;
     float best = tmax_arr ? tmax_arr[i] : tmax_s;
     Ray ray = ray_setup(o, d);
