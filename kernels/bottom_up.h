@@ -62,9 +62,9 @@ inline void combine(Box bl, uint2 ml, Box br, uint2 mr, CollapseRule cm, Box *b,
                      (cnt <= cm.leaf_size || (cnt <= cm.max_leaf_size && leaf <= inner));
     pb.lo.w = make_leaf ? leaf : inner;
     pb.hi.w = pack_count(cnt);
-    uint h = max(ml.y & ~IS_LEAF, mr.y & ~IS_LEAF) + 1;
+    uint h = OP_MAX(ml.y & ~IS_LEAF, mr.y & ~IS_LEAF) + 1;
     *b = pb;
-    *m = (uint2)(min(ml.x, mr.x), make_leaf ? IS_LEAF : h);
+    *m = (uint2)(OP_MIN(ml.x, mr.x), make_leaf ? IS_LEAF : h);
 }
 
 /* (b, m), the node a work-item holds, becomes its parent: combined with the sibling's

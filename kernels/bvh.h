@@ -19,6 +19,9 @@ typedef struct { float4 lo; float4 hi; } Box;
  * is never NaN (inputs are validated). */
 inline float4 vmin4(float4 a, float4 b) { return a < b ? a : b; }
 inline float4 vmax4(float4 a, float4 b) { return a > b ? a : b; }
+/* The same for any scalar or vector type (min/max are out-of-line calls too). */
+#define OP_MIN(a, b) ((a) < (b) ? (a) : (b))
+#define OP_MAX(a, b) ((a) > (b) ? (a) : (b))
 
 /* Element i of a packed 3-vector array (vertices, faces, ray origins) by scalar loads:
  * PoCL 3.0 emits vload3 as an out-of-line call too (the refit gather ran ~20% faster

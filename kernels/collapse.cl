@@ -77,7 +77,7 @@ inline void dp_node(global const Node *nodes, uint i, global const uint *prim_co
     }
     float inner = ct * area + D[WIDTH - 1];
     float leaf = cnt <= max_leaf ? ci * (float)cnt * area : INFINITY;
-    float prev = fmin(leaf, inner);
+    float prev = OP_MIN(leaf, inner);
     handoff_store_float(C, prev);
     ch[0] = leaf <= inner ? 0 : 1;
     kint[i] = K[WIDTH - 1];
@@ -110,8 +110,8 @@ kernel void bin_bottom_up(global const Node *nodes, uint n, global const uint *p
         if (p == INVALID_INDEX) break;
         if (handoff_arrive(&visits[p]) == 0) break;
         uint l = nodes[p].first;
-        handoff_store_uint(prim_first + p, min(handoff_load_uint(prim_first + l),
-                                               handoff_load_uint(prim_first + l + 1)));
+        uint f0 = handoff_load_uint(prim_first + l), f1 = handoff_load_uint(prim_first + l + 1);
+        handoff_store_uint(prim_first + p, OP_MIN(f0, f1));
         handoff_store_uint(prim_count + p, handoff_load_uint(prim_count + l) +
                                            handoff_load_uint(prim_count + l + 1));
 #ifdef SAH_DP

@@ -103,7 +103,8 @@ inline ulong morton_spread2(ulong x)
 inline ulong morton_quantise(float4 d, float4 row, ulong max_q)
 {
     float q = d.x * row.x + d.y * row.y + d.z * row.z;
-    return min(convert_ulong_sat(q), max_q);
+    ulong v = convert_ulong_sat(q);
+    return OP_MIN(v, max_q);
 }
 
 #if MORTON_BITS <= 32
@@ -131,7 +132,8 @@ inline uint morton_spread2_32(uint x)
 inline uint morton_quantise_32(float4 d, float4 row, uint max_q)
 {
     float q = d.x * row.x + d.y * row.y + d.z * row.z;
-    return min(convert_uint_sat(q), max_q);
+    uint v = convert_uint_sat(q);
+    return OP_MIN(v, max_q);
 }
 #endif
 

@@ -58,9 +58,9 @@ kernel void lbvh_karras(global const morton_t *codes, uint n_, global uint2 *raw
         t = (t + 1) >> 1;
         if (lbvh_delta(codes, n, a, i, i + (s + t) * d) > dnode) s += t;
     } while (t > 1);
-    int gamma = i + s * d + min(d, 0);
+    int gamma = i + s * d + OP_MIN(d, 0);
 
-    int lo = min(i, j), hi = max(i, j);
+    int lo = OP_MIN(i, j), hi = OP_MAX(i, j);
     uint left = (lo == gamma) ? (uint)(n - 1 + gamma) : (uint)gamma;
     uint right = (hi == gamma + 1) ? (uint)(n - 1 + gamma + 1) : (uint)(gamma + 1);
     raw[i] = (uint2)(left, right);

@@ -64,6 +64,23 @@ kernel void ploc_init(global const Box *prim_boxes, global const uint *order, ui
 #define RB (((RADIUS) + 7) / 8 * 8)               /* radius rounded up to float8 blocks */
 #define WIN (NN_CHUNK + 2 * RB)
 
+/* Element-wise loads and operators (bvh.h OP_MIN) instead of vload8 / vstore8 / min /
+ * select: PoCL 3.0 emits those builtins as out-of-line calls (objdump of its kernel
+ * cache), 30 call sites in this loop. */
+inline float8 ld8f(const float *p)
+{
+    return (float8)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]);
+}
+inline ulong8 ld8ul(const ulong *p)
+{
+    return (ulong8)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]);
+}
+inline void st8ul(ulong *p, ulong8 v)
+{
+    p[0] = v.s0; p[1] = v.s1; p[2] = v.s2; p[3] = v.s3;
+    p[4] = v.s4; p[5] = v.s5; p[6] = v.s6; p[7] = v.s7;
+}
+
 kernel void ploc_nearest(global const Box *cl_box, global const uint *state, uint force,
                          global uint *nn)
 {
@@ -71,8 +88,8 @@ kernel void ploc_nearest(global const Box *cl_box, global const uint *state, uin
     int m = (int)state[0];
     int c0 = c * NN_CHUNK;
     if (c0 >= m) return;
-    int c1 = min(m, c0 + NN_CHUNK);
-    int w0 = max(0, c0 - RADIUS), w1 = min(m, c1 + RADIUS);
+    int c1 = OP_MIN(m, c0 + NN_CHUNK);
+    int w0 = OP_MAX(0, c0 - RADIUS), w1 = OP_MIN(m, c1 + RADIUS);
     /* the window's boxes as SoA (private), so 8 neighbours are one float8 load */
     float lx[WIN], ly[WIN], lz[WIN], hx[WIN], hy[WIN], hz[WIN];
     for (int k = 0; k < w1 - w0; ++k) {
@@ -94,21 +111,23 @@ kernel void ploc_nearest(global const Box *cl_box, global const uint *state, uin
         ulong fwd = ~0ul;
         for (int blk = 0; blk < RB; blk += 8) {
             int o = la + 1 + blk;
-            float8 ex = vmax8(bx, vload8(0, hx + o)) - vmin8(ax, vload8(0, lx + o));
-            float8 ey = vmax8(by, vload8(0, hy + o)) - vmin8(ay, vload8(0, ly + o));
-            float8 ez = vmax8(bz, vload8(0, hz + o)) - vmin8(az, vload8(0, lz + o));
+            float8 ex = vmax8(bx, ld8f(hx + o)) - vmin8(ax, ld8f(lx + o));
+            float8 ey = vmax8(by, ld8f(hy + o)) - vmin8(ay, ld8f(ly + o));
+            float8 ez = vmax8(bz, ld8f(hz + o)) - vmin8(az, ld8f(lz + o));
             float8 d = ex * ey + ey * ez + ez * ex;      /* half the area: same order */
             int8 t = lane + blk;
             long8 ok = convert_long8((t <= RADIUS) & ((a + t) < w1));
             ulong8 key = (convert_ulong8(as_uint8(d)) << 32) | convert_ulong8(t << 2) | odd;
-            key = select((ulong8)(~0ul), key, ok);
-            ulong4 m4 = min(key.lo, key.hi);
-            ulong2 m2 = min(m4.lo, m4.hi);
-            fwd = min(fwd, min(m2.x, m2.y) | 1ul);       /* j = a + t above a */
+            key = ok ? key : (ulong8)(~0ul);
+            ulong4 m4 = OP_MIN(key.lo, key.hi);
+            ulong2 m2 = OP_MIN(m4.lo, m4.hi);
+            ulong m1 = OP_MIN(m2.x, m2.y) | 1ul;         /* j = a + t above a */
+            fwd = OP_MIN(fwd, m1);
             int slot = RB + a - c0 + 1 + blk;           /* a below j = a + t */
-            vstore8(min(vload8(0, best + slot), key), 0, best + slot);
+            ulong8 old = ld8ul(best + slot);
+            st8ul(best + slot, OP_MIN(old, key));
         }
-        if (a >= c0) best[RB + a - c0] = min(best[RB + a - c0], fwd);
+        if (a >= c0) best[RB + a - c0] = OP_MIN(best[RB + a - c0], fwd);
     }
     for (int i = c0; i < c1; ++i) {
         ulong k = best[RB + i - c0];
@@ -196,9 +215,9 @@ kernel void ploc_compact(global const uint *nn, global const uint *state, uint c
 inline ulong ploc_pair_key(global const Box *cl_box, int a, int j)   /* a < j */
 {
     Box b = cl_box[a], o = cl_box[j];
-    float ex = fmax(b.hi.x, o.hi.x) - fmin(b.lo.x, o.lo.x);
-    float ey = fmax(b.hi.y, o.hi.y) - fmin(b.lo.y, o.lo.y);
-    float ez = fmax(b.hi.z, o.hi.z) - fmin(b.lo.z, o.lo.z);
+    float ex = OP_MAX(b.hi.x, o.hi.x) - OP_MIN(b.lo.x, o.lo.x);
+    float ey = OP_MAX(b.hi.y, o.hi.y) - OP_MIN(b.lo.y, o.lo.y);
+    float ez = OP_MAX(b.hi.z, o.hi.z) - OP_MIN(b.lo.z, o.lo.z);
     float d = ex * ey + ey * ez + ez * ex;
     return ((ulong)as_uint(d) << 32) | (ulong)((j - a) << 2) | ((ulong)(a & 1) << 1);
 }
@@ -217,8 +236,8 @@ kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint2 *
         for (int i = 0; i < m; ++i) {
             ulong best = ~0ul;
             for (int t = 1; t <= RADIUS; ++t) {
-                if (i - t >= 0) best = min(best, ploc_pair_key(cl_box, i - t, i));
-                if (i + t < m) best = min(best, ploc_pair_key(cl_box, i, i + t) | 1ul);
+                if (i - t >= 0) { ulong k = ploc_pair_key(cl_box, i - t, i); best = OP_MIN(best, k); }
+                if (i + t < m) { ulong k = ploc_pair_key(cl_box, i, i + t) | 1ul; best = OP_MIN(best, k); }
             }
             int t = (int)((best >> 2) & 0x3FFFFFFFul);
             nn[i] = (uint)((best & 1ul) ? i + t : i - t);

@@ -29,8 +29,8 @@ inline Ray ray_setup(float3 o, float3 d)
     d = d + (float3)(0.0f);          /* -0 -> +0: zero components get inv = +inf */
     r.org = o;
     r.inv = (float3)(1.0f) / d;
-    r.neg = isless(d, (float3)(0.0f));
-    float3 ad = fabs(d);
+    r.neg = d < (float3)(0.0f);      /* operators: isless and fabs are out-of-line calls */
+    float3 ad = r.neg ? -d : d;
     r.kz = (ad.x >= ad.y && ad.x >= ad.z) ? 0 : (ad.y >= ad.z ? 1 : 2);
     r.kx = r.kz == 2 ? 0 : r.kz + 1;
     r.ky = r.kx == 2 ? 0 : r.kx + 1;
@@ -91,8 +91,9 @@ inline bool tri_hit(global const float *tris, uint k, const Ray *r, float tmin, 
 #endif
     if ((U < 0.0f || V < 0.0f || W < 0.0f) && (U > 0.0f || V > 0.0f || W > 0.0f)) return false;
     float det = U + V + W;
-    if (!(fabs(det) >= FLT_MIN)) return false;   /* degenerate, edge-on, or det so small
-                                                    (subnormal) that 1/det overflows: NaN t */
+    /* degenerate, edge-on, or det so small (subnormal) that 1/det overflows: NaN t
+     * (|det| >= FLT_MIN by operators: fabs is an out-of-line call on PoCL 3.0) */
+    if (!(det >= FLT_MIN || det <= -FLT_MIN)) return false;
     float T = U * (r->sz * Az) + V * (r->sz * Bz) + W * (r->sz * Cz);
     if (det < 0.0f) { det = -det; T = -T; }
     if (T < tmin * det || T >= tmax * det) return false;

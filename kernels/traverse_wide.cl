@@ -43,8 +43,6 @@ typedef int4 intW;
 #endif
 #define LANE_MASK ((uint)(WIDTH - 1))
 #define KEY_NONE 0xFFFFFFFFu
-#define OP_MIN(a, b) ((a) < (b) ? (a) : (b))
-#define OP_MAX(a, b) ((a) > (b) ? (a) : (b))
 #define OP_OR(a, b) ((a) | (b))
 #if WIDTH == 8
 #define HREDUCE(name, OP) inline uint name(uint8 v) { uint4 a = OP(v.lo, v.hi); \
