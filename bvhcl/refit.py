@@ -6,10 +6,14 @@ regathers its triangles into the leaf-ordered array that traversal reads, boxes 
 leaf, and climbs while it is the second child to arrive at the parent (a per-node visit
 counter; no work-item waits on another). A partial refit (``changed=``) and a wide
 tree's refit go level by level from the deepest (the canonical layout puts every child
-after its parent): one launch for the leaves, then one per level of inner nodes. Each
+after its parent): one launch for the leaves, then one per level of inner nodes; a
+partial refit of more than WALK_ABOVE of the faces runs the full walk instead (when
+they are scattered, most of the tree is their ancestors). Each
 node gets its exact float32 min/max from scratch, the same formula on every path, so
 the result passes validate() exactly like a fresh build, and a partial refit writes
-the same bytes a full one would.
+the same bytes a full one would. Either way the boxes stay on the device, where
+traversal reads them; the host's ``nodes`` are read back on first access
+(bvhcl.synced).
 
 Per-tree bookkeeping (parents, depths, the level order, face -> leaf map, the faces in
 leaf order on the device) is computed once on the first refit and cached on the tree;
@@ -23,12 +27,12 @@ import numpy as np
 import pyopencl as cl
 
 from .device import Timer
-from .finalize import NODE_DTYPE
 from .mesh import Mesh, _validate
 
 LOCAL = 64
 RUN_LOCAL = 256        # the one work-group of refit_inner_run
 SMALL_LEVEL = 4096     # levels up to this many nodes are batched into runs
+WALK_ABOVE = 1 / 64    # a partial refit of more of the faces runs the full walk
 
 
 class _RefitState:
@@ -139,16 +143,16 @@ def _pack(order, plan):
     return np.concatenate(parts).astype(np.uint32), packed
 
 
-def _run_inner(dev, ks, plan, list_buf, nodes_buf, copy_out, out_buf, timer):
+def _run_inner(dev, ks, plan, list_buf, nodes_buf, timer):
     for item in plan:
         if item[0] == "level":
             _, begin, n = item
-            dev.run(ks["refit_inner"], n, list_buf, begin, n, nodes_buf, copy_out, out_buf,
+            dev.run(ks["refit_inner"], n, list_buf, begin, n, nodes_buf,
                     local=LOCAL, timer=timer, stage="inner")
         else:
             _, at, n_levels = item
             dev.run(ks["refit_inner_run"], RUN_LOCAL, list_buf, at, n_levels, nodes_buf,
-                    copy_out, out_buf, local=RUN_LOCAL, timer=timer, stage="inner")
+                    local=RUN_LOCAL, timer=timer, stage="inner")
 
 
 def _state(bvh) -> _RefitState:
@@ -235,8 +239,8 @@ def _with_vertices(mesh: Mesh, v32: np.ndarray) -> Mesh:
 
 def refit(bvh, vertices, changed=None):
     """Moves the tree's mesh to `vertices` ((V, 3), same V and faces) and updates every
-    box bottom-up: the device node and triangle buffers, bvh.nodes (in place; after a
-    full refit it is read back from the device on first access, bvhcl.synced), and
+    box bottom-up: the device node and triangle buffers, bvh.nodes (in place, read back
+    from the device on first access: bvhcl.synced), and
     bvh.mesh (a new Mesh holding a copy of `vertices`).
 
     changed: None (refit everything), or the faces whose vertices moved (indices or a
@@ -267,13 +271,16 @@ def refit(bvh, vertices, changed=None):
     faces_buf, leaves_buf = st.device_lists(dev)
     vbuf = dev.read_only(v32)      # CPU: read in place, no 8 MB copy a frame
     timer = Timer()
-    if faces_changed is None:
+    if faces_changed is None or len(faces_changed) > WALK_ABOVE * F:
+        # all of it, or so many faces that their ancestors are a good part of the tree:
+        # the one-launch walk (same bytes as the level path; faces not listed keep their
+        # positions) beats listing the ancestors on the host
         dev.run(ks["refit_walk"], len(st.leaves), leaves_buf, len(st.leaves), vbuf, faces_buf,
                 st.parent_buf, st.visits_buf, nodes_buf, tris_buf, local=LOCAL, timer=timer,
                 stage="walk")
-        bvh._nodes_updated_on_device()   # read back only when someone looks (synced.py)
     else:
-        dirty = _dirty_nodes(st, faces_changed)
+        dirty = _mark_ancestors(st.parent, st.leaf_of_slot[st.slot_of_face[faces_changed]],
+                                st.n_nodes, st.scratch())
         leaves = dirty[~st.inner[dirty]]
         leaves = leaves[np.argsort(st.first[leaves], kind="stable")]
         inner = dirty[st.inner[dirty]]
@@ -281,34 +288,14 @@ def refit(bvh, vertices, changed=None):
         order = np.concatenate([leaves, inner]).astype(np.uint32)
         packed, plan = _pack(order, _plan(_levels(st.depth[inner]), offset=len(leaves)))
         list_buf = dev.upload(packed)
-        out_buf = dev.empty(32 * len(order))
         dev.run(ks["refit_leaves"], len(leaves), list_buf, 0, len(leaves), vbuf, faces_buf,
-                nodes_buf, tris_buf, 1, out_buf, local=LOCAL, timer=timer, stage="leaves")
-        _run_inner(dev, ks, plan, list_buf, nodes_buf, 1, out_buf, timer)
-        out = dev.read(out_buf, NODE_DTYPE, len(order))
-        nodes = bvh.nodes if bvh.nodes.flags.writeable else bvh.nodes.copy()
-        _scatter_rows(nodes, order, out)
-        bvh.nodes = nodes
+                nodes_buf, tris_buf, local=LOCAL, timer=timer, stage="leaves")
+        _run_inner(dev, ks, plan, list_buf, nodes_buf, timer)
+    bvh._nodes_updated_on_device()       # read back only when someone looks (synced.py)
     bvh.mesh = _with_vertices(mesh, v32)
     st.last_seconds = timer.seconds()
     st.last_seconds["wall"] = time.perf_counter() - t0
     return bvh
-
-
-def _scatter_rows(nodes, rows, values):
-    """nodes[rows] = values for structured rows, through a plain uint32 view (numpy's
-    structured fancy assignment is ~10x slower)."""
-    if nodes.flags.c_contiguous:
-        w = nodes.dtype.itemsize // 4
-        nodes.view(np.uint32).reshape(-1, w)[rows] = values.view(np.uint32).reshape(-1, w)
-    else:
-        nodes[rows] = values
-
-
-def _dirty_nodes(st: _RefitState, faces: np.ndarray) -> np.ndarray:
-    """The leaves holding `faces` and all their ancestors (sorted node indices)."""
-    return _mark_ancestors(st.parent, st.leaf_of_slot[st.slot_of_face[faces]], st.n_nodes,
-                           st.scratch())
 
 
 def _mark_ancestors(parent, start, n, scratch=None):
@@ -418,25 +405,19 @@ def refit_wide(wide, vertices, changed=None):
     faces_buf, order_buf = st.device_lists(dev)
     vbuf = dev.read_only(v32)      # CPU: read in place, no 8 MB copy a frame
     timer = Timer()
-    dt = wide._nodes.dtype            # (not .nodes: that would read a stale copy back)
     if faces_changed is None:
         for begin, n in st.levels:
             dev.run(k, n, order_buf, begin, n, vbuf, faces_buf, nodes_buf, tris_buf, tri8_buf,
-                    0, nodes_buf, local=LOCAL, timer=timer, stage="refit")
-        wide._nodes_updated_on_device()  # read back only when someone looks (synced.py)
+                    local=LOCAL, timer=timer, stage="refit")
     else:
         dirty = _mark_ancestors(st.parent, st.owner_of_slot[st.slot_of_face[faces_changed]],
                                 st.n_nodes, st.scratch())
         order = dirty[np.argsort(-st.depth[dirty], kind="stable")]
         list_buf = dev.upload(order.astype(np.uint32))
-        out_buf = dev.empty(dt.itemsize * len(order))
         for begin, n in _levels(st.depth[order]):
             dev.run(k, n, list_buf, begin, n, vbuf, faces_buf, nodes_buf, tris_buf, tri8_buf,
-                    1, out_buf, local=LOCAL, timer=timer, stage="refit")
-        out = dev.read(out_buf, dt, len(order))
-        nodes = wide.nodes if wide.nodes.flags.writeable else wide.nodes.copy()
-        _scatter_rows(nodes, order, out)
-        wide.nodes = nodes
+                    local=LOCAL, timer=timer, stage="refit")
+    wide._nodes_updated_on_device()      # read back only when someone looks (synced.py)
     wide.mesh = _with_vertices(mesh, v32)
     wide._tri8_key = (wide.mesh, wide._buffers)   # the blocks match the new mesh
     st.last_seconds = timer.seconds()

@@ -56,9 +56,6 @@ inline void gather_slot(uint s, global const float *vertices, global const uint 
     *hi = vmax4(*hi, vmax4(vmax4(a, b), c));
 }
 
-/* Leaves list[begin + i]: regather their faces and take the exact min/max of the
- * corners. With copy_out, the updated node also goes to out[begin + i] (compact
- * read-back for partial refits). */
 /* The box of the leaf holding slots [first, first + count), regathering their
  * triangles. */
 inline void leaf_box(uint first, uint count, global const float *vertices,
@@ -72,10 +69,11 @@ inline void leaf_box(uint first, uint count, global const float *vertices,
         gather_slot(first + j, vertices, slot_faces, tris, lo, hi, 0);
 }
 
+/* Leaves list[begin + i]: regather their faces and take the exact min/max of the
+ * corners. */
 kernel void refit_leaves(global const uint *list, uint begin, uint n,
                          global const float *vertices, global const uint *slot_faces,
-                         global Node *nodes, global float4 *tris, uint copy_out,
-                         global Node *out)
+                         global Node *nodes, global float4 *tris)
 {
     uint i = get_global_id(0);
     if (i >= n) return;
@@ -83,7 +81,6 @@ kernel void refit_leaves(global const uint *list, uint begin, uint n,
     float4 lo, hi;
     leaf_box(nodes[k].first, nodes[k].count, vertices, slot_faces, tris, &lo, &hi);
     store_box(nodes + k, lo, hi);
-    if (copy_out) out[begin + i] = nodes[k];
 }
 
 /* Full refit in one launch: leaves[i]'s work-item updates that leaf, then walks up
@@ -122,14 +119,12 @@ kernel void refit_walk(global const uint *leaves, uint n, global const float *ve
 }
 
 /* Inner nodes list[begin + i], all on one level: the union of the two child boxes. */
-kernel void refit_inner(global const uint *list, uint begin, uint n, global Node *nodes,
-                        uint copy_out, global Node *out)
+kernel void refit_inner(global const uint *list, uint begin, uint n, global Node *nodes)
 {
     uint i = get_global_id(0);
     if (i >= n) return;
     uint k = list[begin + i];
     refit_inner_node((global float4 *)nodes, k);
-    if (copy_out) out[begin + i] = nodes[k];
 }
 
 /* A run of small levels (deepest first) in one launch of one work-group: its items
@@ -139,7 +134,7 @@ kernel void refit_inner(global const uint *list, uint begin, uint n, global Node
  * level starts are stored in the list buffer itself, from list[levels_at] (one buffer
  * per refit). */
 kernel void refit_inner_run(global const uint *list, uint levels_at, uint n_levels,
-                            global Node *nodes, uint copy_out, global Node *out)
+                            global Node *nodes)
 {
     global const uint *levels = list + levels_at;
     uint lid = get_local_id(0), size = get_local_size(0);
@@ -148,7 +143,6 @@ kernel void refit_inner_run(global const uint *list, uint levels_at, uint n_leve
         for (uint i = levels[lv] + lid; i < end; i += size) {
             uint k = list[i];
             refit_inner_node((global float4 *)nodes, k);
-            if (copy_out) out[i] = nodes[k];
         }
         barrier(CLK_GLOBAL_MEM_FENCE);
     }
@@ -165,8 +159,7 @@ kernel void refit_inner_run(global const uint *list, uint levels_at, uint n_leve
 
 kernel void refit_wide(global const uint *list, uint begin, uint n,
                        global const float *vertices, global const uint *slot_faces,
-                       global float *wnodes, global float4 *tris, global float *tri8,
-                       uint copy_out, global float *out)
+                       global float *wnodes, global float4 *tris, global float *tri8)
 {
     uint i = get_global_id(0);
     if (i >= n) return;
@@ -191,10 +184,6 @@ kernel void refit_wide(global const uint *list, uint begin, uint n,
         }
         nd[j] = lo.x; nd[WIDTH + j] = lo.y; nd[2 * WIDTH + j] = lo.z;
         nd[3 * WIDTH + j] = hi.x; nd[4 * WIDTH + j] = hi.y; nd[5 * WIDTH + j] = hi.z;
-    }
-    if (copy_out) {
-        global float *o = out + (size_t)(begin + i) * WORDS;
-        for (uint w = 0; w < WORDS; ++w) o[w] = nd[w];
     }
 }
 #endif

@@ -100,7 +100,12 @@ def test_refitted_nodes_reach_the_host(wide):
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_partial_refit_equals_full(method):
+@pytest.mark.parametrize("path", ["levels", "walk"])
+def test_partial_refit_equals_full(method, path, monkeypatch):
+    """A partial refit, by the level path or by the walk it falls back to when many
+    faces change (refit.WALK_ABOVE), writes a full refit's bytes."""
+    from bvhcl import refit as refit_module
+    monkeypatch.setattr(refit_module, "WALK_ABOVE", 2.0 if path == "levels" else 0.0)
     mesh = scenes.icosphere(4)
     rng = np.random.default_rng(0)
     v = mesh.vertices.copy()
@@ -114,6 +119,7 @@ def test_partial_refit_equals_full(method):
     mask[faces] = True
     by_mask = bvhcl.build(mesh, method=method).refit(v, changed=mask)
     want = snapshot(full)
+    assert ("leaves" if path == "levels" else "walk") in by_index._refit_state.last_seconds
     for part in (by_index, by_mask):
         got = snapshot(part)
         assert got[0] == want[0], "nodes differ from a full refit"
@@ -281,6 +287,7 @@ import json, numpy as np, bvhcl
 from bvhcl import scenes
 from bvhcl.refit import changed_faces
 dev = bvhcl.get_device("oclgrind")
+bvhcl.refit.WALK_ABOVE = 2.0                   # partial refits by the level path
 ran = []
 for mesh in (scenes.icosphere(1), bvhcl.Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]])):
     v = mesh.vertices * 1.5
@@ -335,6 +342,7 @@ def test_launch_plans_agree(small_level, monkeypatch):
     method = "lbvh" if "lbvh" in METHODS else METHODS[0]
     want = bvhcl.build(mesh, method=method).refit(v)
     monkeypatch.setattr(refit_module, "SMALL_LEVEL", small_level)
+    monkeypatch.setattr(refit_module, "WALK_ABOVE", 2.0)       # the level path, always
     every = bvhcl.build(mesh, method=method).refit(v, changed=np.arange(mesh.n_faces))
     part = bvhcl.build(mesh, method=method).refit(v, changed=faces)
     st = every._refit_state
