@@ -100,9 +100,12 @@ inline ulong morton_spread2(ulong x)
     return x;
 }
 
-inline ulong morton_quantise(float4 d, float4 row, ulong max_q)
+/* Scalar arguments (no float4 values): LLVM's loop vectorizer, which PoCL runs over
+ * the work-items, gives up on loops holding vector-typed values ("instruction return
+ * type cannot be vectorized"), and this kernel is compute-bound. */
+inline ulong morton_quantise(float dx, float dy, float dz, float4 row, ulong max_q)
 {
-    float q = d.x * row.x + d.y * row.y + d.z * row.z;
+    float q = dx * row.x + dy * row.y + dz * row.z;
     ulong v = convert_ulong_sat(q);
     return OP_MIN(v, max_q);
 }
@@ -129,9 +132,9 @@ inline uint morton_spread2_32(uint x)
     return x;
 }
 
-inline uint morton_quantise_32(float4 d, float4 row, uint max_q)
+inline uint morton_quantise_32(float dx, float dy, float dz, float4 row, uint max_q)
 {
-    float q = d.x * row.x + d.y * row.y + d.z * row.z;
+    float q = dx * row.x + dy * row.y + dz * row.z;
     uint v = convert_uint_sat(q);
     return OP_MIN(v, max_q);
 }
@@ -145,21 +148,25 @@ kernel void morton_codes(global const float4 *centroids, uint n, float4 lo, floa
 {
     uint i = get_global_id(0);
     if (i >= n) return;
-    float4 d = centroids[i] - lo;
+    global const float *c = (global const float *)centroids + 4 * (size_t)i;
+    float dx = c[0] - lo.x, dy = c[1] - lo.y, dz = c[2] - lo.z;
 #if MORTON_BITS <= 32
-    uint q0 = morton_quantise_32(d, row0, (uint)max_q0);
-    uint q1 = morton_quantise_32(d, row1, (uint)max_q1);
-    uint q2 = morton_quantise_32(d, row2, (uint)max_q2);
+    uint q0 = morton_quantise_32(dx, dy, dz, row0, (uint)max_q0);
+    uint q1 = morton_quantise_32(dx, dy, dz, row1, (uint)max_q1);
+    uint q2 = morton_quantise_32(dx, dy, dz, row2, (uint)max_q2);
     uint c3 = (morton_spread3_32(q0) << 2) | (morton_spread3_32(q1) << 1) | morton_spread3_32(q2);
     uint c2 = (morton_spread2_32(q0) << 1) | morton_spread2_32(q1);
-    uint code = n_axes == 3 ? c3 : (n_axes == 2 ? c2 : (n_axes == 1 ? q0 : 0u));
+    /* masks, not ?: chains, which LLVM turns into a switch that blocks vectorizing */
+    uint code = (c3 & (0u - (uint)(n_axes == 3))) | (c2 & (0u - (uint)(n_axes == 2))) |
+                (q0 & (0u - (uint)(n_axes == 1)));
 #else
-    ulong q0 = morton_quantise(d, row0, max_q0);
-    ulong q1 = morton_quantise(d, row1, max_q1);
-    ulong q2 = morton_quantise(d, row2, max_q2);
+    ulong q0 = morton_quantise(dx, dy, dz, row0, max_q0);
+    ulong q1 = morton_quantise(dx, dy, dz, row1, max_q1);
+    ulong q2 = morton_quantise(dx, dy, dz, row2, max_q2);
     ulong c3 = (morton_spread3(q0) << 2) | (morton_spread3(q1) << 1) | morton_spread3(q2);
     ulong c2 = (morton_spread2(q0) << 1) | morton_spread2(q1);
-    ulong code = n_axes == 3 ? c3 : (n_axes == 2 ? c2 : (n_axes == 1 ? q0 : 0ul));
+    ulong code = (c3 & (0ul - (ulong)(n_axes == 3))) | (c2 & (0ul - (ulong)(n_axes == 2))) |
+                 (q0 & (0ul - (ulong)(n_axes == 1)));
 #endif
     codes[i] = (morton_t)code;
     ids[i] = i;
