@@ -4,9 +4,10 @@ Bottom-up in one launch: parent links, exact bounds from primitive boxes, counts
 heights and SAH cost, and (when the builder asks) the SAH leaf collapse; skipped when the
 builder made these itself (RawTree.bottom_up: LBVH's walk, PLOC's merges). Then the emit:
 for range trees (RawTree.contiguous) the child pairs sorted by parent height are written
-in one launch (one host read); other trees take a breadth-first emit with one launch
-set and one read per level that also lays leaf primitives out contiguously. Last, the
-leaf-ordered triangles for traversal."""
+in one launch (one host read); other trees take a breadth-first emit that also lays
+leaf primitives out contiguously: one launch set and one read per wide level, the
+narrow ones (top and tail) in one-work-group runs. Last, the leaf-ordered triangles for
+traversal."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -89,7 +90,14 @@ def _emit_range(geom, tree, bu, ks, timer):
     return nodes, n_nodes, tree.prim_order, depth
 
 
+EMIT_RUN_MAX = 4096     # levels this small run in one work-group (<= finalize.cl's)
+EMIT_RUN_WG = 256
+
+
 def _emit_breadth_first(geom, tree, bu, parent, ks, timer):
+    """Level by level from the root; consecutive levels of at most EMIT_RUN_MAX nodes
+    (the top and the tail) in one launch of emit_levels_run, one read after each run,
+    the wider levels one launch set and one read each."""
     dev, n, n_raw = geom.dev, geom.n, tree.n_raw
     nodes = dev.empty(32 * n_raw)
     prims = dev.empty(4 * n)
@@ -97,17 +105,24 @@ def _emit_breadth_first(geom, tree, bu, parent, ks, timer):
     fr = [dev.empty(4 * cap), dev.empty(4 * cap)]
     st = [dev.empty(4 * cap), dev.empty(4 * cap)]
     flags = dev.empty(4 * cap)
+    state = dev.empty(16)
     dev.seed((fr[0], st[0]), (0, 0))
-    base, nf, levels = 0, 1, 0
+    base, nf, levels, which = 0, 1, 0, 0
+    common = (tree.raw, bu.meta, parent, bu.box, tree.prim_order, nodes, prims)
     while nf:
-        dev.run(ks["emit_flags"], nf, fr[0], nf, bu.meta, flags, timer=timer, stage="finalize")
+        if nf <= EMIT_RUN_MAX:
+            dev.run(ks["emit_levels_run"], EMIT_RUN_WG, EMIT_RUN_MAX, nf, base, levels, which,
+                    fr[0], st[0], fr[1], st[1], *common, state, local=EMIT_RUN_WG,
+                    timer=timer, stage="finalize")
+            nf, base, levels, which = (int(x) for x in dev.read(state, np.uint32, 4))
+            continue
+        cur, nxt = which, 1 - which
+        dev.run(ks["emit_flags"], nf, fr[cur], nf, bu.meta, flags, timer=timer, stage="finalize")
         inner = exclusive_scan(dev, flags, nf, timer=timer, stage="finalize")
-        dev.run(ks["emit_level"], nf, fr[0], st[0], nf, base, base + nf, flags, tree.raw,
-                bu.meta, parent, bu.box, tree.prim_order, nodes, prims,
-                fr[1], st[1], timer=timer, stage="finalize")
+        dev.run(ks["emit_level"], nf, fr[cur], st[cur], nf, base, base + nf, flags, *common,
+                fr[nxt], st[nxt], timer=timer, stage="finalize")
         base += nf
         nf = 2 * inner
-        fr.reverse()
-        st.reverse()
+        which = nxt
         levels += 1
     return nodes, base, prims, levels - 1

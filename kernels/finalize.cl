@@ -174,6 +174,34 @@ inline void emit_subtree_prims(uint x, global const uint2 *raw, global const uin
     }
 }
 
+/* Frontier node i (raw node x, its primitives from start): its node at level_base + i;
+ * a kept inner node puts its children at next_base + 2 child_slot (the scan of the
+ * level's inner flags) and on the next frontier, a leaf copies its subtree's
+ * primitives to prims_out[start ..]. */
+inline void emit_one(uint i, global const uint *frontier, global const uint *frontier_start,
+                     uint level_base, uint next_base, uint child_slot,
+                     global const uint2 *raw, global const uint2 *meta,
+                     global const uint *parent, global const Box *node_box,
+                     global const uint *prim_order, global Node *nodes, global uint *prims_out,
+                     global uint *next_frontier, global uint *next_start)
+{
+    uint x = frontier[i];
+    uint start = frontier_start[i];
+    uint2 r = raw[x];
+    Box b = node_box[x];
+    if (kept_inner(meta[x])) {
+        uint k = 2 * child_slot;
+        write_node(nodes + level_base + i, b, next_base + k, 0);
+        next_frontier[k] = r.x;
+        next_start[k] = start;
+        next_frontier[k + 1] = r.y;
+        next_start[k + 1] = start + unpack_count(node_box[r.x].hi.w);
+    } else {
+        write_node(nodes + level_base + i, b, start, unpack_count(b.hi.w));
+        emit_subtree_prims(x, raw, parent, prim_order, prims_out, start);
+    }
+}
+
 kernel void emit_level(global const uint *frontier, global const uint *frontier_start, uint nf,
                        uint level_base, uint next_base, global const uint *child_slot,
                        global const uint2 *raw, global const uint2 *meta,
@@ -184,19 +212,48 @@ kernel void emit_level(global const uint *frontier, global const uint *frontier_
 {
     uint i = get_global_id(0);
     if (i >= nf) return;
-    uint x = frontier[i];
-    uint start = frontier_start[i];
-    uint2 r = raw[x];
-    Box b = node_box[x];
-    if (kept_inner(meta[x])) {
-        uint k = 2 * child_slot[i];
-        write_node(nodes + level_base + i, b, next_base + k, 0);
-        next_frontier[k] = r.x;
-        next_start[k] = start;
-        next_frontier[k + 1] = r.y;
-        next_start[k + 1] = start + unpack_count(node_box[r.x].hi.w);
-    } else {
-        write_node(nodes + level_base + i, b, start, unpack_count(b.hi.w));
-        emit_subtree_prims(x, raw, parent, prim_order, prims_out, start);
+    emit_one(i, frontier, frontier_start, level_base, next_base, child_slot[i], raw,
+             meta, parent, node_box, prim_order, nodes, prims_out, next_frontier, next_start);
+}
+
+/* Consecutive levels of at most EMIT_RUN_MAX nodes in one launch of one work-group (the
+ * top of the tree and its tail): emit_flags, the scan and emit_level of each level
+ * meet at barriers instead of costing a launch set and a host read (~0.3 ms on PoCL)
+ * each. The frontier ping-pongs between (fr0, st0) and (fr1, st1), `which` naming the
+ * current one. Stops when the frontier is empty or exceeds max_nf (<= EMIT_RUN_MAX) and
+ * leaves (nf, base, levels, which) in state[0..3] for the host. */
+#define EMIT_RUN_MAX 4096
+kernel void emit_levels_run(uint max_nf, uint nf, uint base, uint levels, uint which,
+                            global uint *fr0, global uint *st0, global uint *fr1,
+                            global uint *st1, global const uint2 *raw,
+                            global const uint2 *meta, global const uint *parent,
+                            global const Box *node_box, global const uint *prim_order,
+                            global Node *nodes, global uint *prims_out, global uint *state)
+{
+    local uint slot[EMIT_RUN_MAX];
+    local uint n_inner;
+    uint lid = get_local_id(0), size = get_local_size(0);
+    while (nf > 0 && nf <= max_nf) {
+        global uint *fr = which ? fr1 : fr0, *st = which ? st1 : st0;
+        global uint *nfr = which ? fr0 : fr1, *nst = which ? st0 : st1;
+        for (uint i = lid; i < nf; i += size) slot[i] = kept_inner(meta[fr[i]]) ? 1u : 0u;
+        barrier(CLK_LOCAL_MEM_FENCE);
+        if (lid == 0) {                  /* <= 4096 adds: cheaper than a parallel scan here */
+            uint acc = 0;
+            for (uint i = 0; i < nf; ++i) { uint f = slot[i]; slot[i] = acc; acc += f; }
+            n_inner = acc;
+        }
+        barrier(CLK_LOCAL_MEM_FENCE);
+        for (uint i = lid; i < nf; i += size)
+            emit_one(i, fr, st, base, base + nf, slot[i], raw, meta, parent, node_box,
+                     prim_order, nodes, prims_out, nfr, nst);
+        base += nf;
+        nf = 2 * n_inner;
+        which ^= 1u;
+        ++levels;
+        barrier(CLK_GLOBAL_MEM_FENCE | CLK_LOCAL_MEM_FENCE);   /* next frontier written */
+    }
+    if (lid == 0) {
+        state[0] = nf; state[1] = base; state[2] = levels; state[3] = which;
     }
 }

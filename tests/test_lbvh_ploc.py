@@ -164,6 +164,21 @@ def test_ploc_tree_does_not_depend_on_sync_interval_or_tail(monkeypatch):
         assert got.nodes.tobytes() == want.nodes.tobytes(), (sync, tail)
 
 
+
+def test_breadth_first_emit_does_not_depend_on_run_size(monkeypatch):
+    """finalize's breadth-first emit runs levels of at most EMIT_RUN_MAX nodes in one
+    work-group and wider ones a launch set each: any split between the two writes the
+    same tree (one-level runs, a mix, everything in runs)."""
+    from bvhcl import finalize
+    mesh = scenes.random_soup(20_000, seed=3)
+    want = bvhcl.build(mesh, method="ploc")
+    for run_max in (1, 2, 64, 4096):
+        monkeypatch.setattr(finalize, "EMIT_RUN_MAX", run_max)
+        got = bvhcl.build(mesh, method="ploc")
+        assert got.nodes.tobytes() == want.nodes.tobytes(), run_max
+        assert got.prim_ids.tobytes() == want.prim_ids.tobytes(), run_max
+        assert got.depth == want.depth
+
 def _reference_ploc_sah(lo, hi, radius):
     """numpy PLOC over clusters in the given order (leaf cost 1, one triangle a leaf):
     nearest neighbour by merged area within radius, mutual pairs merge, in-order
