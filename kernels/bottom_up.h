@@ -69,7 +69,7 @@ inline void combine(Box bl, uint2 ml, Box br, uint2 mr, CollapseRule cm, Box *b,
 
 /* (b, m), the node a work-item holds, becomes its parent: combined with the sibling's
  * results, which another work-item stored (read through handoff.h). */
-inline void combine_sibling(global const Box *node_box, global const uint2 *meta, uint sib,
+ALWAYS_INLINE void combine_sibling(global const Box *node_box, global const uint2 *meta, uint sib,
                             bool sib_is_right, Box *b, uint2 *m, CollapseRule cm)
 {
     Box bs = load_box(node_box, sib);

@@ -23,6 +23,15 @@ inline float4 vmax4(float4 a, float4 b) { return a > b ? a : b; }
 #define OP_MIN(a, b) ((a) < (b) ? (a) : (b))
 #define OP_MAX(a, b) ((a) > (b) ? (a) : (b))
 
+/* Helpers in hot loops: clang's inliner leaves large ones (the triangle tests, the
+ * bottom-up combine) as calls by its cost model, which then reload their arguments
+ * through memory on every call. */
+#ifdef __clang__
+#define ALWAYS_INLINE inline __attribute__((always_inline))
+#else
+#define ALWAYS_INLINE inline
+#endif
+
 /* Element i of a packed 3-vector array (vertices, faces, ray origins) by scalar loads:
  * PoCL 3.0 emits vload3 as an out-of-line call too (the refit gather ran ~20% faster
  * without it). */

@@ -67,7 +67,7 @@ inline bool box_hit(global const float4 *nodes4, uint node, const Ray *r, float 
 /* Watertight ray/triangle test (Woop, Benthin, Wald 2013). tris holds 12 floats per
  * triangle (three float4 vertices), read by component so the ray's axis permutation
  * costs no branches. Accepts tmin <= t < tmax. */
-inline bool tri_hit(global const float *tris, uint k, const Ray *r, float tmin, float tmax,
+ALWAYS_INLINE bool tri_hit(global const float *tris, uint k, const Ray *r, float tmin, float tmax,
                     float *t_out, float *u_out, float *v_out)
 {
     global const float *p = tris + 12 * k;

@@ -87,7 +87,7 @@ inline float key_dist(uint k)
  * partial blocks, masked. Lanes on an edge in float (U, V or W == 0) are decided by
  * tri_hit itself (its fp64 rule). Closest hit: the nearest accepted lane (ties: lowest
  * index), as tri_hit's loop would pick up to ties of equal t. Returns true on a hit. */
-inline bool leaf_hit(global const float8 *tri8, global const float *tris, uint first,
+ALWAYS_INLINE bool leaf_hit(global const float8 *tri8, global const float *tris, uint first,
                      uint count, const Ray *r, float tmin, float *best, int *best_k,
                      float *bu, float *bv, uint *n_tested)
 {
