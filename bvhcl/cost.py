@@ -40,3 +40,27 @@ def sah_cost(lo, hi, counts, cost: CostModel) -> float:
     if area[0] > 0:
         return float(total / area[0])
     return float(cost.intersection_cost * counts.max())
+
+
+SAH_CHUNK = 512       # kernels/cost.cl: nodes summed per work-item
+
+
+def sah_cost_device(dev, nodes_buf, n_nodes: int, cost: CostModel) -> float:
+    """sah_cost of the canonical tree in `nodes_buf` (NODE_DTYPE) summed on the device:
+    one launch and a read of n_nodes / 512 floats instead of reading the nodes back
+    (icosphere(8): ~1 ms against ~35 ms). Agrees with sah_cost to ~1e-6 relative (float32
+    terms, Kahan-summed per chunk, chunks added in float64); for per-frame bookkeeping
+    (DynamicBVH), not for reported metrics."""
+    if n_nodes == 0:
+        return 0.0
+    n_chunks = (n_nodes + SAH_CHUNK - 1) // SAH_CHUNK
+    partials = dev.empty(4 * (n_chunks + 1))
+    dev.run(dev.kernels("cost.cl")["sah_partials"], n_chunks, nodes_buf, n_nodes,
+            float(cost.traversal_cost), float(cost.intersection_cost), partials)
+    p = dev.read(partials, np.float32, n_chunks + 1).astype(np.float64)
+    total, root_area = p[:-1].sum(), p[-1]
+    if root_area > 0:
+        return float(total / root_area)
+    from .finalize import NODE_DTYPE       # a zero-area root: sah_cost's leaf-count rule
+    nodes = dev.read(nodes_buf, NODE_DTYPE, n_nodes)
+    return sah_cost(nodes["lo"], nodes["hi"], nodes["count"], cost)

@@ -34,7 +34,7 @@ import numpy as np
 from . import rays as raysets
 from .builders import methods
 from .bvh import BVH, build
-from .cost import sah_cost
+from .cost import sah_cost_device
 from .device import get_device
 from .mesh import as_mesh
 
@@ -55,8 +55,11 @@ def default_method() -> str:
 
 
 def _sah(bvh: BVH) -> float:
-    n = bvh.nodes
-    return sah_cost(n["lo"], n["hi"], n["count"], bvh.cost)
+    """The tree's SAH, summed where its nodes are (bvhcl.cost.sah_cost_device): after a
+    refit they are on the device, and reading them back each frame would cost more
+    than the refit (icosphere(8): ~35 ms against ~12)."""
+    dev, bufs = bvh._device_buffers()
+    return sah_cost_device(dev, bufs[0], bvh.n_nodes, bvh.cost)
 
 
 class DynamicBVH:
@@ -188,7 +191,8 @@ class DynamicBVH:
     def _choose(self) -> str:
         if self.policy != "auto":
             return self.policy
-        if self.max_degradation is not None and self.bvh.degradation > self.max_degradation:
+        if self.max_degradation is not None and self.bvh.sah_at_build > 0 and \
+                _sah(self.bvh) / self.bvh.sah_at_build > self.max_degradation:
             return "rebuild"
         net = self._rebuild_extra()
         if self._excess >= net:                                    # rent-or-buy: buy
@@ -223,10 +227,13 @@ class DynamicBVH:
         return self.bvh.occluded(*args, **kwargs)
 
     def stats(self) -> dict:
+        """Counters and costs; sah and degradation are summed on the device (_sah), within
+        ~1e-6 of bvh.stats()["sah"] and bvh.degradation."""
+        sah, s0 = _sah(self.bvh), self.bvh.sah_at_build
         return {"method": self.method, "policy": self.policy, "frames": self.frames,
                 "refits": self.refits, "rebuilds": self.rebuilds,
-                "sah": _sah(self.bvh), "sah_at_build": self.bvh.sah_at_build,
-                "degradation": self.bvh.degradation, "growth": self._growth,
+                "sah": sah, "sah_at_build": s0,
+                "degradation": sah / s0 if s0 > 0 else 1.0, "growth": self._growth,
                 "build_seconds": self._build_seconds,
                 "refit_seconds": self._refit_seconds, "rebuild_extra_seconds": self._rebuild_extra(),
                 "trace_cost": self.trace_cost,

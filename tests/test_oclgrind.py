@@ -67,6 +67,9 @@ for mesh in meshes:
             ran.append("refit")
         except NotImplementedError:
             pass
+        from bvhcl.cost import sah_cost_device        # DynamicBVH's per-frame SAH
+        d, bufs = bvh._device_buffers()
+        sah_cost_device(d, bufs[0], bvh.n_nodes, bvh.cost)
 print(json.dumps(ran))
 '''
 

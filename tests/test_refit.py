@@ -210,6 +210,26 @@ def test_animations_are_lazy_and_sized():
             anim.frame(60)
 
 
+
+def test_device_sah_matches_host():
+    """DynamicBVH's per-frame SAH is summed on the device (cost.sah_cost_device): it
+    agrees with the host's float64 sum, after refits too, and on a zero-area root."""
+    from bvhcl.cost import sah_cost, sah_cost_device
+    point = np.zeros((3, 3), np.float32)
+    cases = [scenes.icosphere(4), scenes.random_soup(3000, seed=2), scenes.identical(50),
+             bvhcl.Mesh(point, [[0, 1, 2]] * 9)]
+    for mesh in cases:
+        for method in ("lbvh", "binned_sah"):
+            bvh = bvhcl.build(mesh, method=method, leaf_size=1)
+            for v in (None, mesh.vertices * np.float32(1.7) + np.float32(0.2)):
+                if v is not None:
+                    bvh.refit(v)
+                dev, bufs = bvh._device_buffers()
+                got = sah_cost_device(dev, bufs[0], bvh.n_nodes, bvh.cost)
+                n = bvh.nodes
+                want = sah_cost(n["lo"], n["hi"], n["count"], bvh.cost)
+                assert got == pytest.approx(want, rel=1e-6), (mesh.n_faces, method)
+
 def test_dynamic_fixed_policies():
     anim = animation.twist(scenes.icosphere(2), frames=6)
     for policy, refits, rebuilds in (("refit", 5, 0), ("rebuild", 0, 5)):
