@@ -48,9 +48,10 @@ SAH_CHUNK = 512       # kernels/cost.cl: nodes summed per work-item
 def sah_cost_device(dev, nodes_buf, n_nodes: int, cost: CostModel) -> float:
     """sah_cost of the canonical tree in `nodes_buf` (NODE_DTYPE) summed on the device:
     one launch and a read of n_nodes / 512 floats instead of reading the nodes back
-    (icosphere(8): ~1 ms against ~35 ms). Agrees with sah_cost to ~1e-6 relative (float32
-    terms, Kahan-summed per chunk, chunks added in float64); for per-frame bookkeeping
-    (DynamicBVH), not for reported metrics."""
+    (icosphere(8): ~4 ms against ~35 ms). Agrees with sah_cost to ~1e-6 relative (float32
+    terms over extents scaled to the root's, Kahan-summed per chunk, chunks added in
+    float64); DynamicBVH's per-frame SAH. A sum that is not finite anyway falls back to
+    the host."""
     if n_nodes == 0:
         return 0.0
     n_chunks = (n_nodes + SAH_CHUNK - 1) // SAH_CHUNK
@@ -59,8 +60,8 @@ def sah_cost_device(dev, nodes_buf, n_nodes: int, cost: CostModel) -> float:
             float(cost.traversal_cost), float(cost.intersection_cost), partials)
     p = dev.read(partials, np.float32, n_chunks + 1).astype(np.float64)
     total, root_area = p[:-1].sum(), p[-1]
-    if root_area > 0:
+    if root_area > 0 and np.isfinite(total / root_area):
         return float(total / root_area)
-    from .finalize import NODE_DTYPE       # a zero-area root: sah_cost's leaf-count rule
+    from .finalize import NODE_DTYPE       # zero-area root: sah_cost's leaf-count rule
     nodes = dev.read(nodes_buf, NODE_DTYPE, n_nodes)
     return sah_cost(nodes["lo"], nodes["hi"], nodes["count"], cost)

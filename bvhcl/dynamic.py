@@ -115,6 +115,9 @@ class DynamicBVH:
         t0 = time.perf_counter()
         self.bvh = build(mesh, method=self.method, device=self.device, **self.build_options)
         self.bvh.sah_at_build
+        # the SAH at build the policy compares against, summed like every later frame's
+        # (_sah), so an unmoved tree's ratio is exactly 1
+        self._sah0 = _sah(self.bvh)
         self._build_seconds = time.perf_counter() - t0 - (self.device.compile_seconds - c0)
         self._excess = 0.0
         self._since_build = 0
@@ -153,10 +156,10 @@ class DynamicBVH:
                 refitted = (_sah(self.bvh), self._since_build + 1)
             self._build(_with_vertices(mesh, v32))
             self.rebuilds += 1
-            if refitted is not None and self.bvh.sah_at_build > 0:
+            if refitted is not None and self._sah0 > 0:
                 # unclipped: fresh builds' SAH scatters by a percent or two either way,
                 # so clipping each sample at 0 would bias the mean upwards
-                g = (refitted[0] / self.bvh.sah_at_build - 1.0) / refitted[1]
+                g = (refitted[0] / self._sah0 - 1.0) / refitted[1]
                 self._growth = g if self._growth is None else 0.5 * (self._growth + g)
         else:
             c0 = self.device.compile_seconds
@@ -170,10 +173,9 @@ class DynamicBVH:
             self.refits += 1
             self._since_build += 1
         sah = degradation = None
-        if self.policy == "auto":          # fixed policies skip the (host) SAH pass
+        if self.policy == "auto":          # fixed policies skip the SAH pass
             sah = _sah(self.bvh)
-            s0 = self.bvh.sah_at_build
-            degradation = sah / s0 if s0 > 0 else 1.0
+            degradation = sah / self._sah0 if self._sah0 > 0 else 1.0
         if action == "refit" and sah:
             # before any rebuild has measured the growth, SAH / SAH at build stands in
             # (it also counts changes a fresh build would see, so it over-rebuilds)
@@ -191,8 +193,8 @@ class DynamicBVH:
     def _choose(self) -> str:
         if self.policy != "auto":
             return self.policy
-        if self.max_degradation is not None and self.bvh.sah_at_build > 0 and \
-                _sah(self.bvh) / self.bvh.sah_at_build > self.max_degradation:
+        if self.max_degradation is not None and self._sah0 > 0 and \
+                _sah(self.bvh) / self._sah0 > self.max_degradation:
             return "rebuild"
         net = self._rebuild_extra()
         if self._excess >= net:                                    # rent-or-buy: buy
@@ -227,9 +229,9 @@ class DynamicBVH:
         return self.bvh.occluded(*args, **kwargs)
 
     def stats(self) -> dict:
-        """Counters and costs; sah and degradation are summed on the device (_sah), within
-        ~1e-6 of bvh.stats()["sah"] and bvh.degradation."""
-        sah, s0 = _sah(self.bvh), self.bvh.sah_at_build
+        """Counters and costs; sah, sah_at_build and degradation are summed on the device
+        (_sah), within ~1e-6 of bvh.stats()["sah"], bvh.sah_at_build, bvh.degradation."""
+        sah, s0 = _sah(self.bvh), self._sah0
         return {"method": self.method, "policy": self.policy, "frames": self.frames,
                 "refits": self.refits, "rebuilds": self.rebuilds,
                 "sah": sah, "sah_at_build": s0,

@@ -365,9 +365,10 @@ class _WideRefitState:
 
 
 def _own_tris(tree, st, dev, buffers):
-    """A collapse shares the binary tree's triangle buffer with its wide tree; the first
-    refit of either gives it a buffer of its own (a device copy), so refitting one never
-    moves the other's triangles under its boxes."""
+    """A collapse shares the binary tree's triangle buffer with its wide tree (and then
+    forgets the binary tree's ownership of it, wide.collapse); the first refit of either
+    after that gives it a buffer of its own (a device copy), so refitting one never moves
+    the other's triangles under its boxes."""
     nodes_buf, tris_buf, prims_buf = buffers
     if getattr(st, "tris_buf", None) is not tris_buf:
         own = dev.empty(48 * len(tree.prim_ids))

@@ -56,7 +56,7 @@ def collapse(bvh, width: int = 8, method: str = "sah", device=None) -> "WideBVH"
         raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
     W = int(width)
     dt = wide_dtype(W)
-    n = len(bvh.nodes)
+    n = bvh.n_nodes
     if n == 0:
         return WideBVH(bvh.mesh, np.zeros(0, dt), bvh.prim_ids, W, 0, method, bvh.method,
                        bvh.cost, bvh.policy, device=get_device(device) if device is not None else None)
@@ -68,7 +68,8 @@ def collapse(bvh, width: int = 8, method: str = "sah", device=None) -> "WideBVH"
     compile0 = dev.compile_seconds
     timer = Timer()
     st = "collapse"
-    root_area = float(box_areas(bvh.nodes["lo"][:1], bvh.nodes["hi"][:1])[0])
+    root = bvh._root_node()              # not all the nodes: a refit may have them on the device
+    root_area = float(box_areas(root["lo"], root["hi"])[0])
     inv_root = 1.0 / root_area if root_area > 0 else 1.0
     parent = dev.empty(4 * n)
     dev.run(ks["bin_parents"], n, nb, n, parent, timer=timer, stage=st)
@@ -106,6 +107,9 @@ def collapse(bvh, width: int = 8, method: str = "sah", device=None) -> "WideBVH"
     timings = timer.seconds()
     out = WideBVH(bvh.mesh, nodes, bvh.prim_ids, W, levels - 1, method, bvh.method, bvh.cost,
                   bvh.policy, timings=timings, device=dev, buffers=(wide, tb, pb))
+    st = getattr(bvh, "_refit_state", None)
+    if st is not None:       # tb is shared now: the binary tree's next refit copies it first
+        st.tris_buf = None
     out.compile_seconds = dev.compile_seconds - compile0
     return out
 
@@ -153,7 +157,8 @@ class WideBVH(DeviceSyncedNodes):
 
     def _tri8_buffer(self, dev):
         """tri_blocks() of the leaf-ordered triangles on `dev`, rebuilt when the mesh
-        object changes (refit replaces it) or the device buffers were dropped."""
+        object changes without the blocks (a refit rewrites them and re-keys them) or the
+        device buffers were dropped."""
         src = self._tri8_key          # the (mesh, buffers) objects it was made from
         if self._tri8 is None or src is None or src[0] is not self.mesh or src[1] is not self._buffers:
             self._tri8 = dev.to_device(tri_blocks(self._leaf_triangles()))

@@ -1,9 +1,10 @@
-/* Refit: new vertex positions, same topology. A full refit is one launch of refit_walk:
- * each leaf's work-item updates its leaf, then climbs while it is the second child to
- * arrive at the parent (handoff.h), so no work-item ever waits on another. A partial
- * refit launches refit_leaves over the changed leaves, then refit_inner once per level
- * of their ancestors, deepest first (in the canonical layout a level only reads the
- * level below it). Every node is recomputed from scratch by the same formula, the
+/* Refit: new vertex positions, same topology. A full refit (and a partial one of more
+ * than bvhcl.refit.WALK_ABOVE of the faces) is one launch of refit_walk: each leaf's
+ * work-item updates its leaf, then climbs while it is the second child to arrive at the
+ * parent (handoff.h), so no work-item ever waits on another. A smaller partial refit
+ * launches refit_leaves over the changed leaves, then refit_inner once per level of
+ * their ancestors, deepest first (in the canonical layout a level only reads the level
+ * below it). Every node is recomputed from scratch by the same formula, the
  * children's boxes taken left then right, so a partial refit writes exactly the bytes
  * a full one does. Triangles are read through the faces in leaf order (faces[prim_ids],
  * kept by the host): one sequential read per slot instead of a random one. */

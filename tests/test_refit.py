@@ -230,6 +230,48 @@ def test_device_sah_matches_host():
                 want = sah_cost(n["lo"], n["hi"], n["count"], bvh.cost)
                 assert got == pytest.approx(want, rel=1e-6), (mesh.n_faces, method)
 
+
+def test_refit_after_collapse_keeps_the_wide_trees_triangles():
+    """A binary tree refitted, then collapsed, then refitted again: the wide tree (which
+    shared its triangle buffer) still traces the frame it was made from."""
+    mesh = scenes.icosphere(3)
+    v1 = mesh.vertices * np.float32(1.5)
+    bvh = bvhcl.build(mesh, method="lbvh")
+    bvh.refit(v1)
+    wide = bvh.collapse(8)
+    bvh.refit(mesh.vertices * np.float32(0.5))
+    dev, (nb, tb, pb) = wide._device_buffers()
+    got = dev.read(tb, np.float32, 12 * mesh.n_faces).reshape(-1, 3, 4)[:, :, :3]
+    assert np.array_equal(got, v1[mesh.faces[wide.prim_ids]])
+    frame1 = bvhcl.Mesh(v1, mesh.faces)
+    ref = EmbreeReference(frame1)
+    o, d = rays.random_rays(frame1, 2000, seed=5)
+    assert compare_hits(wide.intersect(o, d), ref.intersect(o, d))["mismatches"] == 0
+    wide.validate()
+
+
+def test_dynamic_max_degradation_one_keeps_an_unmoved_tree():
+    """SAH now and SAH at build are summed the same way, so a frame that moves nothing
+    has degradation exactly 1 and max_degradation=1.0 does not rebuild."""
+    mesh = scenes.random_soup(3000, seed=1)
+    dyn = bvhcl.DynamicBVH(mesh, method="binned_sah", max_degradation=1.0, trace_cost=1e-9)
+    for _ in range(3):
+        dyn.update(mesh.vertices)
+    assert [h["action"] for h in dyn.history] == ["refit"] * 3
+    assert dyn.stats()["degradation"] == 1.0
+
+
+def test_device_sah_of_huge_and_tiny_scenes():
+    """The device SAH scales extents by the root's, so 1e20-unit scenes do not overflow."""
+    from bvhcl.cost import sah_cost, sah_cost_device
+    mesh = scenes.icosphere(3)
+    for scale in (1e20, 1e-20):
+        bvh = bvhcl.build(bvhcl.Mesh(mesh.vertices * np.float32(scale), mesh.faces), method="lbvh")
+        dev, bufs = bvh._device_buffers()
+        n = bvh.nodes
+        want = sah_cost(n["lo"], n["hi"], n["count"], bvh.cost)
+        assert sah_cost_device(dev, bufs[0], bvh.n_nodes, bvh.cost) == pytest.approx(want, rel=1e-6)
+
 def test_dynamic_fixed_policies():
     anim = animation.twist(scenes.icosphere(2), frames=6)
     for policy, refits, rebuilds in (("refit", 5, 0), ("rebuild", 0, 5)):
