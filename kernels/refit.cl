@@ -22,16 +22,20 @@ inline void store_box(global Node *nd, float4 lo, float4 hi)
     nd->hi[0] = hi.x; nd->hi[1] = hi.y; nd->hi[2] = hi.z;
 }
 
-/* A Node is two float4s: (lo, first) and (hi, count). Whole-float4 loads and stores
- * (the w lanes carried through untouched) are ~2x faster on PoCL than per-field ones. */
+/* Inner node k from its two children, left then right. A Node is two float4s: (lo,
+ * first) and (hi, count); whole-float4 loads and stores (the w lanes carried through
+ * untouched) are ~2x faster on PoCL than per-field ones. Through handoff.h because
+ * refit_walk passes nodes between work-items (plain accesses under OpenCL C 2.0+; a
+ * plain read of the w lanes would race the parent's atomic read under 1.2). */
 inline void refit_inner_node(global float4 *n4, uint k)
 {
-    float4 a = n4[2 * k], b = n4[2 * k + 1];
+    float4 a = handoff_load_float4(n4 + 2 * k), b = handoff_load_float4(n4 + 2 * k + 1);
     uint c = as_uint(a.w);
-    float4 l0 = n4[2 * c], l1 = n4[2 * c + 1], r0 = n4[2 * c + 2], r1 = n4[2 * c + 3];
+    float4 l0 = handoff_load_float4(n4 + 2 * c), l1 = handoff_load_float4(n4 + 2 * c + 1);
+    float4 r0 = handoff_load_float4(n4 + 2 * c + 2), r1 = handoff_load_float4(n4 + 2 * c + 3);
     float4 lo = vmin4(l0, r0), hi = vmax4(l1, r1);
-    n4[2 * k] = (float4)(lo.xyz, a.w);
-    n4[2 * k + 1] = (float4)(hi.xyz, b.w);
+    handoff_store_float4(n4 + 2 * k, (float4)(lo.xyz, a.w));
+    handoff_store_float4(n4 + 2 * k + 1, (float4)(hi.xyz, b.w));
 }
 
 /* The face in slot s (slot_faces = faces in leaf order): corners into tris[3s .. 3s+2]
@@ -86,12 +90,10 @@ kernel void refit_leaves(global const uint *list, uint begin, uint n,
 
 /* Full refit in one launch: leaves[i]'s work-item updates that leaf, then walks up
  * (parent[]: INVALID_INDEX at the root); at each parent the first child to arrive
- * stops and the second computes the parent from both children, left then right (the
- * boxes refit_inner_node makes). Nodes pass between work-items, so every node access
- * here goes through handoff.h (the w lanes, first and count, are written back as they
- * were: under OpenCL 1.2 a plain read of them would race the parent's atomic read). Each
- * second arriver sets the counter back to 0 (nobody else touches it in this launch),
- * so visits[] is all zero before every walk. */
+ * stops and the second computes the parent (refit_inner_node). Nodes pass between
+ * work-items, so every node access here goes through handoff.h. Each second arriver
+ * sets the counter back to 0 (nobody else touches it in this launch), so visits[] is
+ * all zero before every walk. */
 kernel void refit_walk(global const uint *leaves, uint n, global const float *vertices,
                        global const uint *slot_faces, global const uint *parent,
                        global uint *visits, global float4 *n4, global float4 *tris)
@@ -107,15 +109,7 @@ kernel void refit_walk(global const uint *leaves, uint n, global const float *ve
     for (uint p = parent[k]; p != INVALID_INDEX; p = parent[p]) {
         if (handoff_arrive(visits + p) == 0u) return;    /* the sibling is not done yet */
         handoff_store_uint(visits + p, 0u);
-        a = handoff_load_float4(n4 + 2 * p);
-        b = handoff_load_float4(n4 + 2 * p + 1);
-        uint c = as_uint(a.w);
-        float4 l0 = handoff_load_float4(n4 + 2 * c), l1 = handoff_load_float4(n4 + 2 * c + 1);
-        float4 r0 = handoff_load_float4(n4 + 2 * c + 2), r1 = handoff_load_float4(n4 + 2 * c + 3);
-        lo = vmin4(l0, r0);
-        hi = vmax4(l1, r1);
-        handoff_store_float4(n4 + 2 * p, (float4)(lo.xyz, a.w));
-        handoff_store_float4(n4 + 2 * p + 1, (float4)(hi.xyz, b.w));
+        refit_inner_node(n4, p);
     }
 }
 
