@@ -114,7 +114,6 @@ class DynamicBVH:
         c0 = self.device.compile_seconds
         t0 = time.perf_counter()
         self.bvh = build(mesh, method=self.method, device=self.device, **self.build_options)
-        self.bvh.sah_at_build
         # the SAH at build the policy compares against, summed like every later frame's
         # (_sah), so an unmoved tree's ratio is exactly 1
         self._sah0 = _sah(self.bvh)
