@@ -32,6 +32,23 @@ inline float4 vmax4(float4 a, float4 b) { return a > b ? a : b; }
 #define ALWAYS_INLINE inline
 #endif
 
+/* Stores to write-once streams that no kernel reads back soon (the leaf-ordered
+ * triangles, per-primitive bounds, Morton codes): clang's non-temporal store, on x86 a
+ * streaming store that skips reading each cache line in before overwriting it (a
+ * 63 MB triangle stream: 3.2-5.1 ms plain, 1.5-1.7 ms streamed, PoCL here). Streaming
+ * stores are weakly ordered, but the locked instructions with which PoCL's threads
+ * finish a command flush them (Intel SDM 11.3.1), so a later command or the host sees
+ * them; no work-item of the same kernel may read what it streamed. Other compilers get a
+ * plain store. */
+#if defined(__has_builtin)
+#if __has_builtin(__builtin_nontemporal_store)
+#define STREAM_STORE(v, p) __builtin_nontemporal_store((v), (p))
+#endif
+#endif
+#ifndef STREAM_STORE
+#define STREAM_STORE(v, p) (*(p) = (v))
+#endif
+
 /* Element i of a packed 3-vector array (vertices, faces, ray origins) by scalar loads:
  * PoCL 3.0 emits vload3 as an out-of-line call too (the refit gather ran ~20% faster
  * without it). */

@@ -11,8 +11,9 @@ kernel void prim_bounds(global const float *vertices, global const uint *faces, 
     Box box;
     box.lo = vmin4(vmin4(a, b), c);
     box.hi = vmax4(vmax4(a, b), c);
-    boxes[i] = box;
-    centroids[i] = 0.5f * (box.lo + box.hi);
+    STREAM_STORE(box.lo, &boxes[i].lo);
+    STREAM_STORE(box.hi, &boxes[i].hi);
+    STREAM_STORE(0.5f * (box.lo + box.hi), centroids + i);
 }
 
 /* One work-item per chunk of boxes; run again on the partials to reach one box. */
@@ -46,7 +47,10 @@ kernel void gather_boxes(global const Box *boxes, global const uint *prim_order,
                          global Box *out)
 {
     uint k = get_global_id(0);
-    if (k < n) out[k] = boxes[prim_order[k]];
+    if (k >= n) return;
+    Box b = boxes[prim_order[k]];
+    STREAM_STORE(b.lo, &out[k].lo);
+    STREAM_STORE(b.hi, &out[k].hi);
 }
 
 /* Vertices of face prim_order[k] as tris[3k .. 3k+2], the layout traversal reads. */
@@ -56,9 +60,9 @@ kernel void gather_triangles(global const float *vertices, global const uint *fa
     uint k = get_global_id(0);
     if (k >= n) return;
     uint3 f = load_face(faces, prim_order[k]);
-    tris[3 * k + 0] = load_point(vertices, f.x);
-    tris[3 * k + 1] = load_point(vertices, f.y);
-    tris[3 * k + 2] = load_point(vertices, f.z);
+    STREAM_STORE(load_point(vertices, f.x), tris + 3 * k);
+    STREAM_STORE(load_point(vertices, f.y), tris + 3 * k + 1);
+    STREAM_STORE(load_point(vertices, f.z), tris + 3 * k + 2);
 }
 
 /* ---- Morton codes ---------------------------------------------------------------
