@@ -53,15 +53,20 @@ def embree_build(mesh, runs):
     return float(np.median([EmbreeReference(mesh).build_seconds for _ in range(runs)]))
 
 
-def camera_mrays(bvh, mesh, size=192, runs=3):
+def camera_mrays(trees, mesh, size=384, runs=5):
+    """Camera-ray Mrays/s of each tree and its mean nodes visited per ray; the trees'
+    runs interleaved so that the machine's drift hits them alike (a few ms each: at
+    192x192 rays and 3 runs the noise exceeded the differences)."""
     o, d = rays.camera_rays(mesh, size, size)
-    bvh.intersect(o, d)                                      # warm-up: compiles
-    ts = []
+    steps = [float(np.asarray(b.intersect(o, d, return_steps=True).steps)
+                   .reshape(len(o), -1)[:, 0].mean()) for b in trees]   # also warms up
+    ts = [[] for _ in trees]
     for _ in range(runs):
-        t0 = time.perf_counter()
-        bvh.intersect(o, d)
-        ts.append(time.perf_counter() - t0)
-    return len(o) / float(np.median(ts)) * 1e-6
+        for b, t in zip(trees, ts):
+            t0 = time.perf_counter()
+            b.intersect(o, d)
+            t.append(time.perf_counter() - t0)
+    return [(len(o) / float(np.median(t)) * 1e-6, s) for t, s in zip(ts, steps)]
 
 
 def ref_method():
@@ -111,7 +116,7 @@ def section_meshes(mesh_list, runs, emb_runs, lines):
               f"| mesh | triangles | SAH {ref} | LBVH SAH ratio | PLOC SAH ratio | "
               + ("binned SAH ratio | " if have_binned else "") +
               "Embree build ms | LBVH ms (/Embree) | PLOC ms (/Embree) | "
-              "PLOC Mrays/s | " + ("binned Mrays/s |" if have_binned else ""),
+              "PLOC Mrays/s (nodes/ray) | " + ("binned Mrays/s (nodes/ray) |" if have_binned else ""),
               "|---|---:|---:|---:|---:|" + ("---:|" if have_binned else "") + "---:|---:|---:|---:|"
               + ("---:|" if have_binned else "")]
     ratios = {"lbvh": [], "ploc": [], "binned": [], "lbvh_t": [], "ploc_t": []}
@@ -131,15 +136,16 @@ def section_meshes(mesh_list, runs, emb_runs, lines):
             ratios["binned"].append(bb.stats()["sah"] / ref_sah)
             cells.append(f"{ratios['binned'][-1]:.3f}")
         cells += [f"{emb * 1e3:.1f}", f"{lw * 1e3:.1f} ({lw / emb:.2f})",
-                  f"{pw * 1e3:.1f} ({pw / emb:.2f})", f"{camera_mrays(pb, mesh):.2f}"]
-        if have_binned:
-            cells.append(f"{camera_mrays(bb, mesh):.2f}")
+                  f"{pw * 1e3:.1f} ({pw / emb:.2f})"]
+        cells += [f"{mr:.2f} ({st:.1f})" for mr, st in
+                  camera_mrays([pb, bb] if have_binned else [pb], mesh)]
         lines.append("| " + " | ".join(cells) + " |")
         print(lines[-1], flush=True)
     g = {k: float(np.exp(np.mean(np.log(v)))) for k, v in ratios.items() if v}
     lines += ["", "Geometric means: " + ", ".join(f"{k} {v:.3f}" for k, v in g.items()) +
-              " (`_t`: build time / Embree build). Mrays/s: 192x192 camera rays, closest hit, "
-              "this device.", ""]
+              " (`_t`: build time / Embree build). Mrays/s: 384x384 camera rays, closest hit, "
+              "this device, median of 5 runs interleaved between the two trees; in brackets "
+              "the mean nodes visited per ray.", ""]
 
 
 def section_bits(mesh_list, lines):
