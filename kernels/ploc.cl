@@ -7,7 +7,7 @@
  * The live cluster count and the next free raw node index sit on the device (state[0],
  * state[1]), so the host can queue several iterations without reading anything back:
  * every launch covers the last count the host knows (an upper bound) and work-items at
- * or beyond the live count only write the zero flags the scan needs. Raw inner nodes are
+ * or beyond the live count only write the zero counts the scan needs. Raw inner nodes are
  * allocated downwards from n - 2, so the last merge (the root) is raw node 0; the leaves
  * are raw nodes n - 1 .. 2n - 2 in Morton order. */
 #include "bvh.h"
@@ -138,23 +138,33 @@ kernel void ploc_nearest(global const Box *cl_box, global const uint *state, uin
     }
 }
 
-/* flags[i]: cluster i survives (not merged into a lower position);
- * flags[cap + i]: cluster i makes a merged node (mutual pair, lower position). */
-kernel void ploc_flags(global const uint *nn, global const uint *state, uint cap,
-                       global uint *flags)
+/* Compaction, in chunks of `chunk` consecutive clusters, one work-item each: on a CPU a
+ * sequential pass per chunk beats per-cluster flags and a work-group scan over them
+ * (PoCL runs such scans' barrier rounds as loops over the work-group). ploc_count
+ * writes each chunk's survivors (sums[c]: clusters not merged into a lower position)
+ * and merged nodes (sums[n_chunks + c]: mutual pairs, counted at the lower position);
+ * their exclusive scan gives every chunk its first output slot and merge rank. */
+inline void pair_of(global const uint *nn, uint i, uint *j, uint *mutual)
 {
-    uint i = get_global_id(0);
-    if (i >= cap) return;
-    uint m = state[0];
+    *j = nn[i];
+    *mutual = *j != INVALID_INDEX && nn[*j] == i;
+}
+
+kernel void ploc_count(global const uint *nn, global const uint *state, uint chunk,
+                       uint n_chunks, global uint *sums)
+{
+    uint c = get_global_id(0);
+    if (c >= n_chunks) return;
+    uint b = c * chunk, e = OP_MIN(state[0], b + chunk);
     uint keep = 0, merge = 0;
-    if (i < m) {
-        uint j = nn[i];
-        uint mutual = j != INVALID_INDEX && nn[j] == i;
-        keep = !mutual || i < j;
-        merge = mutual && i < j;
+    for (uint i = b; i < e; ++i) {
+        uint j, mutual;
+        pair_of(nn, i, &j, &mutual);
+        keep += !mutual || i < j;
+        merge += mutual && i < j;
     }
-    flags[i] = keep;
-    flags[cap + i] = merge;
+    sums[c] = keep;
+    sums[n_chunks + c] = merge;
 }
 
 /* Cluster i into slot dst of the out arrays, merged with cluster j into raw node `node`
@@ -181,9 +191,10 @@ inline void emit_cluster(uint i, uint j, uint node, uint dst, global const uint 
     out_meta[dst] = m;
 }
 
-/* Writes the surviving clusters in order, makes the merged nodes, updates the state. */
-kernel void ploc_compact(global const uint *nn, global const uint *state, uint cap,
-                         global const uint *offsets, global const uint *total,
+/* Writes the surviving clusters in order, makes the merged nodes, updates the state;
+ * offsets: the exclusive scan of ploc_count's sums, total: their sum. */
+kernel void ploc_compact(global const uint *nn, global const uint *state, uint chunk,
+                         uint n_chunks, global const uint *offsets, global const uint *total,
                          global const uint *cl_node, global const Box *cl_box,
                          global const uint2 *cl_meta, global uint2 *raw,
                          global uint *out_node, global Box *out_box, global uint2 *out_meta,
@@ -192,20 +203,24 @@ kernel void ploc_compact(global const uint *nn, global const uint *state, uint c
                          uint max_leaf_size, uint do_collapse)
 {
     CollapseRule cm = {trav_cost, isect_cost, leaf_size, max_leaf_size, do_collapse};
-    uint i = get_global_id(0);
-    uint m = state[0];
-    uint kept = offsets[cap];                    /* survivors: sum of the keep flags */
-    if (i == 0) {
+    uint c = get_global_id(0);
+    uint kept = offsets[n_chunks];               /* survivors: the sum of sums[0, n_chunks) */
+    uint next = state[1];                        /* merged nodes take next - 1, next - 2, ... */
+    if (c == 0) {
         state_out[0] = kept;
-        state_out[1] = state[1] - (total[0] - kept);
+        state_out[1] = next - (total[0] - kept);
     }
-    if (i >= m) return;
-    uint j = nn[i];
-    uint mutual = j != INVALID_INDEX && nn[j] == i;
-    if (mutual && i > j) return;                 /* absorbed by cluster j */
-    uint node = mutual ? state[1] - 1 - (offsets[cap + i] - kept) : 0u;
-    emit_cluster(i, mutual ? j : INVALID_INDEX, node, offsets[i], cl_node, cl_box, cl_meta,
-                 raw, out_node, out_box, out_meta, node_box, meta, cm);
+    if (c >= n_chunks) return;
+    uint b = c * chunk, e = OP_MIN(state[0], b + chunk);
+    uint dst = offsets[c], rank = offsets[n_chunks + c] - kept;
+    for (uint i = b; i < e; ++i) {
+        uint j, mutual;
+        pair_of(nn, i, &j, &mutual);
+        if (mutual && i > j) continue;           /* absorbed by cluster j */
+        uint node = mutual ? next - 1 - rank++ : 0u;
+        emit_cluster(i, mutual ? j : INVALID_INDEX, node, dst++, cl_node, cl_box, cl_meta,
+                     raw, out_node, out_box, out_meta, node_box, meta, cm);
+    }
 }
 
 /* The last iterations, once few clusters are left (host: TAIL), run in one work-item:

@@ -148,20 +148,26 @@ def test_bad_options(method, opts):
         bvhcl.build(scenes.icosphere(1), method=method, **opts)
 
 
-def test_ploc_tree_does_not_depend_on_sync_interval_or_tail(monkeypatch):
-    """The host reads the live count every SYNC_EVERY iterations, and the last TAIL
-    clusters are merged by one sequential launch: queued iterations after the last merge
-    must be no-ops and the sequential tail must follow the parallel rule exactly, so
-    every setting gives the same tree."""
+def test_ploc_tree_does_not_depend_on_batching(monkeypatch):
+    """The host reads the live count every SYNC_EVERY iterations, the last TAIL
+    clusters are merged by one sequential launch, and compaction runs in chunks of
+    clusters (at least COMPACT_CHUNK_MIN, at most COMPACT_CHUNKS_MAX chunks): queued
+    iterations after the last merge must be no-ops, the sequential tail must follow the
+    parallel rule exactly and chunk boundaries (pairs split across them, chunks past the
+    live count) must not matter, so every setting gives the same tree."""
     from bvhcl.builders import ploc
     mesh = scenes.random_soup(20_000, seed=8)
     want = bvhcl.build(mesh, method="ploc")
     check_build(want, mesh, n_random=1000, camera=16)
-    for sync, tail in ((1, 4096), (7, 2048), (3, 1), (2, 1_000_000)):
+    for sync, tail, chunk_min, chunks_max in ((1, 4096, 256, 512), (7, 2048, 1, 512),
+                                              (3, 1, 7, 3), (2, 1_000_000, 256, 512),
+                                              (3, 1, 1, 100_000)):
         monkeypatch.setattr(ploc, "SYNC_EVERY", sync)
         monkeypatch.setattr(ploc, "TAIL", tail)
+        monkeypatch.setattr(ploc, "COMPACT_CHUNK_MIN", chunk_min)
+        monkeypatch.setattr(ploc, "COMPACT_CHUNKS_MAX", chunks_max)
         got = bvhcl.build(mesh, method="ploc")
-        assert got.nodes.tobytes() == want.nodes.tobytes(), (sync, tail)
+        assert got.nodes.tobytes() == want.nodes.tobytes(), (sync, tail, chunk_min, chunks_max)
 
 
 

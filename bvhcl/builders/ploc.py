@@ -2,7 +2,7 @@
 device (kernels/ploc.cl). Primitives in Morton order (shared with LBVH) are the first
 clusters; each iteration every cluster finds its nearest neighbour among `radius`
 clusters on either side (surface area of the merged box), mutual nearest neighbours
-merge and one prefix scan compacts the survivors. Each merge also makes the merged
+merge and a prefix scan of per-chunk counts compacts the survivors. Each merge also makes the merged
 node's bounds, count, SAH cost and leaf-collapse decision (kernels/bottom_up.h), so
 finalize skips its bottom-up pass and only lays the tree out.
 
@@ -21,13 +21,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..prims import exclusive_scan
+from ..prims import SCAN_BLOCK, exclusive_scan
 from . import BottomUp, RawTree, collapse_rule, register
 from .lbvh import sorted_morton
 
 SYNC_EVERY = 3
 TAIL = 2048         # at most this many clusters left: one sequential launch finishes
 NN_CHUNK = 64       # kernels/ploc.cl: clusters per work-item of the neighbour search
+# compaction: clusters per work-item at least, and at most SCAN_BLOCK / 2 chunks, so that
+# the scan of their (survivor, merge) counts is one launch
+COMPACT_CHUNK_MIN = 256
+COMPACT_CHUNKS_MAX = SCAN_BLOCK // 2
 RADIUS_MAX = 64
 
 
@@ -51,7 +55,7 @@ def build_ploc(geom, policy, cost, timer, radius=8, morton_bits=30):
     meta = [dev.empty(8 * n), dev.empty(8 * n)]
     state = [dev.empty(8), dev.empty(8)]
     nn = dev.empty(4 * n)
-    flags = dev.empty(4 * 2 * n)
+    sums, total = dev.empty(4 * 2 * COMPACT_CHUNKS_MAX), dev.empty(4)
     bu = BottomUp(dev, 2 * n - 1)
     rule = collapse_rule(policy, cost, True)
     dev.run(ks["ploc_init"], n, geom.boxes, order, n, raw, node[0], box[0], meta[0], state[0],
@@ -59,16 +63,19 @@ def build_ploc(geom, policy, cost, timer, radius=8, morton_bits=30):
     m, force = n, False
     while m > TAIL:
         cap = m                      # a bound on the live count for this batch
+        chunk = max(COMPACT_CHUNK_MIN, -(-cap // COMPACT_CHUNKS_MAX))
+        n_chunks = -(-cap // chunk)
         for _ in range(SYNC_EVERY):
             dev.run(ks["ploc_nearest"], (cap + NN_CHUNK - 1) // NN_CHUNK, box[0],
                     state[0], force, nn, local=16, timer=timer, stage="ploc")
             force = False
-            dev.run(ks["ploc_flags"], cap, nn, state[0], cap, flags, timer=timer, stage="ploc")
-            total = exclusive_scan(dev, flags, 2 * cap, timer=timer, stage="ploc",
-                                   read_total=False)
-            dev.run(ks["ploc_compact"], cap, nn, state[0], cap, flags, total, node[0], box[0],
-                    meta[0], raw, node[1], box[1], meta[1], state[1], bu.box, bu.meta, *rule,
+            dev.run(ks["ploc_count"], n_chunks, nn, state[0], chunk, n_chunks, sums,
                     timer=timer, stage="ploc")
+            exclusive_scan(dev, sums, 2 * n_chunks, timer=timer, stage="ploc",
+                           read_total=False, total=total)
+            dev.run(ks["ploc_compact"], n_chunks, nn, state[0], chunk, n_chunks, sums, total,
+                    node[0], box[0], meta[0], raw, node[1], box[1], meta[1], state[1], bu.box,
+                    bu.meta, *rule, timer=timer, stage="ploc")
             for pair in (node, box, meta, state):
                 pair.reverse()
         live = int(dev.read(state[0], np.uint32, 2)[0])
