@@ -30,20 +30,17 @@ typedef uint8 uintW;
 typedef int8 intW;
 #define as_uintW as_uint8
 #define LANES ((uint8)(0, 1, 2, 3, 4, 5, 6, 7))
-#define LANE_BITS ((uint8)(1, 2, 4, 8, 16, 32, 64, 128))
 #elif WIDTH == 4
 typedef float4 floatW;
 typedef uint4 uintW;
 typedef int4 intW;
 #define as_uintW as_uint4
 #define LANES ((uint4)(0, 1, 2, 3))
-#define LANE_BITS ((uint4)(1, 2, 4, 8))
 #else
 #error "WIDTH must be 4 or 8"
 #endif
 #define LANE_MASK ((uint)(WIDTH - 1))
 #define KEY_NONE 0xFFFFFFFFu
-#define OP_OR(a, b) ((a) | (b))
 #if WIDTH == 8
 #define HREDUCE(name, OP) inline uint name(uint8 v) { uint4 a = OP(v.lo, v.hi); \
     uint2 b = OP(a.lo, a.hi); return OP(b.x, b.y); }
@@ -51,10 +48,39 @@ typedef int4 intW;
 #define HREDUCE(name, OP) inline uint name(uint4 v) { uint2 b = OP(v.lo, v.hi); \
     return OP(b.x, b.y); }
 #endif
-inline uint hor8(uint8 v) { uint4 a = v.lo | v.hi; uint2 b = a.lo | a.hi; return b.x | b.y; }
 HREDUCE(hmin, OP_MIN)
 HREDUCE(hmax, OP_MAX)
-HREDUCE(hor, OP_OR)
+
+/* Lane bits of a comparison mask (lanes 0 or -1): bit j set where lane j is. On x86
+ * (PoCL compiles for the host, with its feature macros) one movmskps reads the sign
+ * bits; elsewhere an AND with the lane bits and an OR reduction, which LLVM compiles
+ * to ~7 shuffles and ORs (BVH8 random rays on Sponza 7.2-7.3 -> 7.8-8.2 Mrays/s with the
+ * former; Oclgrind and other devices take the latter). */
+#if defined(__clang__) && defined(__AVX__)
+#define MASK8(m) ((uint)__builtin_ia32_movmskps256(as_float8(m)))
+#define MASK4(m) ((uint)__builtin_ia32_movmskps(as_float4(m)))
+#else
+inline uint mask8_bits(int8 m)
+{
+    uint8 v = as_uint8(m) & (uint8)(1, 2, 4, 8, 16, 32, 64, 128);
+    uint4 a = v.lo | v.hi;
+    uint2 b = a.lo | a.hi;
+    return b.x | b.y;
+}
+inline uint mask4_bits(int4 m)
+{
+    uint4 v = as_uint4(m) & (uint4)(1, 2, 4, 8);
+    uint2 b = v.lo | v.hi;
+    return b.x | b.y;
+}
+#define MASK8(m) mask8_bits(m)
+#define MASK4(m) mask4_bits(m)
+#endif
+#if WIDTH == 8
+#define MASKW(m) MASK8(m)
+#else
+#define MASKW(m) MASK4(m)
+#endif
 
 /* Order-preserving float -> uint with the low bits replaced by the lane: one uint min
  * or max then sorts children by distance. Dropping those bits only lowers the distance
@@ -124,15 +150,15 @@ ALWAYS_INLINE bool leaf_hit(global const float8 *tri8, global const float *tris,
         det = flip ? -det : det;
         T = flip ? -T : T;
         ok &= ~((T < (float8)(tmin) * det) | (T >= (float8)(*best) * det));
-        *n_tested += (uint)bit_count8(hor8(as_uint8(in) & (uint8)(1, 2, 4, 8, 16, 32, 64, 128)));
-        if (hor8(as_uint8(ok))) {
+        *n_tested += (uint)bit_count8(MASK8(in));
+        if (MASK8(ok)) {
             float8 inv_det = (float8)(1.0f) / det;
             float8 t = T * inv_det;
             float8 tm = ok ? t : (float8)(INFINITY);
             float4 m4 = OP_MIN(tm.lo, tm.hi);
             float2 m2 = OP_MIN(m4.lo, m4.hi);
             float m = OP_MIN(m2.x, m2.y);
-            uint bits = hor8(as_uint8(ok & (tm == (float8)(m))) & (uint8)(1, 2, 4, 8, 16, 32, 64, 128));
+            uint bits = MASK8(ok & (tm == (float8)(m)));
             uint j = bit_count8((bits & (0u - bits)) - 1u);     /* lowest set lane */
             float8 sgn = (U + V + W) < zero ? (float8)(-1.0f) : (float8)(1.0f);
             int8 pick = lanes == (int8)((int)j);        /* other lanes may be inf/NaN */
@@ -149,7 +175,7 @@ ALWAYS_INLINE bool leaf_hit(global const float8 *tri8, global const float *tris,
 #endif
         }
 #ifdef HAVE_FP64
-        uint eb = hor8(as_uint8(edge) & (uint8)(1, 2, 4, 8, 16, 32, 64, 128));
+        uint eb = MASK8(edge);
         for (uint j = 0; eb && j < 8; ++j) {
             if (!(eb & (1u << j))) continue;
             eb &= ~(1u << j);
@@ -221,9 +247,9 @@ kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const f
         uintW count = ((global const uintW *)(p + 6))[1];
         intW hit = (tn <= tf) & (child != (uintW)(INVALID_INDEX));
         intW is_leaf = count != (uintW)(0);
-        uintW hit_bits = as_uintW(hit) & LANE_BITS;
-        uint leaf_bits = hor(hit_bits & as_uintW(is_leaf));
-        uint inner_bits = hor(hit_bits) & ~leaf_bits;
+        uint hit_bits = MASKW(hit);
+        uint leaf_bits = hit_bits & MASKW(is_leaf);
+        uint inner_bits = hit_bits & ~leaf_bits;
 #ifdef ANY_HIT
         /* any hit: order does not matter, stop at the first triangle hit */
         for (uint j = 0; leaf_bits && j < WIDTH; ++j) {
@@ -264,7 +290,7 @@ kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const f
         if (inner_bits) {
             /* inner children still no farther than the best hit */
             intW in = hit & ~is_leaf & (tn <= (floatW)(best));
-            uint in_bits = hor(as_uintW(in) & LANE_BITS);
+            uint in_bits = MASKW(in);
             if (in_bits) {
                 uint n_in = bit_count8(in_bits);
                 uintW in_keys = in ? keys : (uintW)(0);
