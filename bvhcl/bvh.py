@@ -14,7 +14,7 @@ from .builders.auto import candidates as auto_candidates
 from .cost import CostModel, sah_cost
 from .device import Timer, get_device
 from .finalize import NODE_DTYPE, finalize
-from .geometry import upload
+from .geometry import tri_blocks, upload
 from .mesh import Mesh, as_mesh
 from .synced import DeviceSyncedNodes
 
@@ -45,7 +45,7 @@ class BVH(DeviceSyncedNodes):
         self.timings = dict(timings or {})
         self.compile_seconds = compile_seconds
         self._device = device
-        self._buffers = buffers      # (nodes, tris, prim_ids) on self._device
+        self._buffers = buffers      # (nodes, tri8 triangles, prim_ids) on self._device
         self._sah_at_build = None
 
     def __repr__(self):
@@ -58,9 +58,7 @@ class BVH(DeviceSyncedNodes):
         if self._buffers is None or dev is not self._device:
             tris = self.mesh.vertices[self.mesh.faces[self.prim_ids]] if len(self.prim_ids) else \
                 np.zeros((0, 3, 3), np.float32)
-            tris4 = np.zeros((len(tris), 3, 4), np.float32)
-            tris4[..., :3] = tris
-            self._buffers = (dev.to_device(self.nodes), dev.to_device(tris4),
+            self._buffers = (dev.to_device(self.nodes), dev.to_device(tri_blocks(tris)),
                              dev.to_device(self.prim_ids))
             self._device = dev
         return dev, self._buffers

@@ -58,13 +58,30 @@ def gather_boxes(dev: Device, geom: Geometry, prim_order, timer: Timer, stage: s
     return out
 
 
+def tri8_bytes(n: int) -> int:
+    """Bytes of n triangles in the device layout (tri_blocks): 36 a triangle, whole
+    blocks of 8."""
+    return 288 * max(1, (n + 7) // 8)
+
+
+def tri_blocks(tris: np.ndarray) -> np.ndarray:
+    """Leaf-ordered triangles (n, 3, 3) in the device layout both traversals read
+    (kernels/bvh.h tri8_at): per block of 8 triangles 9 rows of 8 lanes, v0x v0y v0z
+    v1x ... v2z (36 bytes a triangle; padding lanes 0), so a leaf is tested 8 triangles
+    at a time with float8 operations."""
+    nb = (len(tris) + 7) // 8
+    out = np.zeros((max(nb, 1) * 8, 3, 3), np.float32)
+    out[:len(tris)] = tris
+    return np.ascontiguousarray(out.reshape(-1, 8, 9).transpose(0, 2, 1))
+
+
 def gather_triangles(dev: Device, geom: Geometry, prim_order, timer: Timer):
-    """Leaf-ordered triangles (three float4 per face), the layout traversal reads."""
-    tris = dev.empty(48 * geom.n)
+    """Leaf-ordered triangles in the device layout (tri_blocks), gathered on the device."""
+    tri8 = dev.empty(tri8_bytes(geom.n))
     ks = dev.kernels("geometry.cl")
-    dev.run(ks["gather_triangles"], geom.n, geom.vertices, geom.faces, prim_order, geom.n, tris,
-            timer=timer, stage="finalize")
-    return tris
+    dev.run(ks["gather_triangles"], (geom.n + 7) // 8, geom.vertices, geom.faces, prim_order,
+            geom.n, tri8, timer=timer, stage="finalize")
+    return tri8
 
 
 # ---- Morton codes -----------------------------------------------------------------

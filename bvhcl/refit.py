@@ -27,6 +27,7 @@ import numpy as np
 import pyopencl as cl
 
 from .device import Timer
+from .geometry import tri8_bytes
 from .mesh import Mesh, _validate
 
 LOCAL = 64
@@ -371,8 +372,8 @@ def _own_tris(tree, st, dev, buffers):
     the other's triangles under its boxes."""
     nodes_buf, tris_buf, prims_buf = buffers
     if getattr(st, "tris_buf", None) is not tris_buf:
-        own = dev.empty(48 * len(tree.prim_ids))
-        cl.enqueue_copy(dev.queue, own, tris_buf, byte_count=48 * len(tree.prim_ids))
+        own = dev.empty(tri8_bytes(len(tree.prim_ids)))
+        cl.enqueue_copy(dev.queue, own, tris_buf, byte_count=tri8_bytes(len(tree.prim_ids)))
         tree._buffers = (nodes_buf, own, prims_buf)
         st.tris_buf = own
     return st.tris_buf
@@ -398,7 +399,6 @@ def refit_wide(wide, vertices, changed=None):
     v32 = check_vertices(mesh, vertices, st.used)
     t0 = time.perf_counter()
     dev, bufs = wide._device_buffers()
-    tri8_buf = wide._tri8_buffer(dev)   # updated in place with tris (no host rebuild)
     tris_buf = _own_tris(wide, st, dev, bufs)
     nodes_buf = wide._buffers[0]
     W = wide.width
@@ -408,7 +408,7 @@ def refit_wide(wide, vertices, changed=None):
     timer = Timer()
     if faces_changed is None:
         for begin, n in st.levels:
-            dev.run(k, n, order_buf, begin, n, vbuf, faces_buf, nodes_buf, tris_buf, tri8_buf,
+            dev.run(k, n, order_buf, begin, n, vbuf, faces_buf, nodes_buf, tris_buf,
                     local=LOCAL, timer=timer, stage="refit")
     else:
         dirty = _mark_ancestors(st.parent, st.owner_of_slot[st.slot_of_face[faces_changed]],
@@ -416,11 +416,10 @@ def refit_wide(wide, vertices, changed=None):
         order = dirty[np.argsort(-st.depth[dirty], kind="stable")]
         list_buf = dev.upload(order.astype(np.uint32))
         for begin, n in _levels(st.depth[order]):
-            dev.run(k, n, list_buf, begin, n, vbuf, faces_buf, nodes_buf, tris_buf, tri8_buf,
+            dev.run(k, n, list_buf, begin, n, vbuf, faces_buf, nodes_buf, tris_buf,
                     local=LOCAL, timer=timer, stage="refit")
     wide._nodes_updated_on_device()      # read back only when someone looks (synced.py)
     wide.mesh = _with_vertices(mesh, v32)
-    wide._tri8_key = (wide.mesh, wide._buffers)   # the blocks match the new mesh
     st.last_seconds = timer.seconds()
     st.last_seconds["wall"] = time.perf_counter() - t0
     return wide

@@ -21,6 +21,7 @@ import numpy as np
 from .builders import LeafPolicy
 from .cost import CostModel, box_areas
 from .device import Timer, get_device
+from .geometry import tri_blocks
 from .mesh import Mesh
 from .synced import DeviceSyncedNodes
 from .prims import exclusive_scan
@@ -135,9 +136,7 @@ class WideBVH(DeviceSyncedNodes):
         self.compile_seconds = 0.0
         self.last_kernel_seconds = 0.0   # device time of the latest query's trace kernel
         self._device = device
-        self._buffers = buffers      # (nodes, tris, prim_ids) on self._device
-        self._tri8 = None            # tri_blocks() of the leaf-ordered triangles, there too
-        self._tri8_key = None
+        self._buffers = buffers      # (nodes, tri8 triangles, prim_ids) on self._device
 
     def __repr__(self):
         return (f"<bvhcl.WideBVH{self.width} {self.method} from {self.source_method}: "
@@ -146,24 +145,11 @@ class WideBVH(DeviceSyncedNodes):
     def _device_buffers(self, device=None):
         dev = get_device(device) if device is not None else (self._device or get_device())
         if self._buffers is None or dev is not self._device:
-            tris = self._leaf_triangles()
-            tris4 = np.zeros((len(tris), 3, 4), np.float32)
-            tris4[..., :3] = tris
-            self._buffers = (dev.to_device(self.nodes), dev.to_device(tris4),
+            self._buffers = (dev.to_device(self.nodes),
+                             dev.to_device(tri_blocks(self._leaf_triangles())),
                              dev.to_device(self.prim_ids))
             self._device = dev
-            self._tri8 = None
         return dev, self._buffers
-
-    def _tri8_buffer(self, dev):
-        """tri_blocks() of the leaf-ordered triangles on `dev`, rebuilt when the mesh
-        object changes without the blocks (a refit rewrites them and re-keys them) or the
-        device buffers were dropped."""
-        src = self._tri8_key          # the (mesh, buffers) objects it was made from
-        if self._tri8 is None or src is None or src[0] is not self.mesh or src[1] is not self._buffers:
-            self._tri8 = dev.to_device(tri_blocks(self._leaf_triangles()))
-            self._tri8_key = (self.mesh, self._buffers)
-        return self._tri8
 
     def _leaf_triangles(self):
         if len(self.prim_ids) == 0:
@@ -176,7 +162,6 @@ class WideBVH(DeviceSyncedNodes):
         """Closest hit per ray, as BVH.intersect (steps: wide nodes visited, triangles
         tested)."""
         dev, bufs = self._device_buffers(device)
-        bufs = bufs + (self._tri8_buffer(dev),)
         ks = []
         t, prim, u, v, steps = trace_wide(dev, bufs, self.n_nodes, self.width, self.depth,
                                           origins, directions, tmin, tmax, want_uv=uv,
@@ -189,7 +174,6 @@ class WideBVH(DeviceSyncedNodes):
                  local_size=LOCAL_SIZE) -> np.ndarray:
         """True where any triangle is hit with tmin <= t < tmax (stops at the first)."""
         dev, bufs = self._device_buffers(device)
-        bufs = bufs + (self._tri8_buffer(dev),)
         ks = []
         _, hit, _, _, _ = trace_wide(dev, bufs, self.n_nodes, self.width, self.depth,
                                      origins, directions, tmin, tmax, any_hit=True,
@@ -378,15 +362,6 @@ def validate_wide(nodes, prim_ids, mesh: Mesh, width: int):
 
 
 # --- traversal ---------------------------------------------------------------------
-def tri_blocks(tris: np.ndarray) -> np.ndarray:
-    """Leaf-ordered triangles (n, 3, 3) in blocks of 8 for the vector leaf test: per
-    block 9 float8 rows v0x v0y v0z v1x ... v2z (36 bytes a triangle; padding lanes 0)."""
-    nb = (len(tris) + 7) // 8
-    out = np.zeros((max(nb, 1) * 8, 3, 3), np.float32)
-    out[:len(tris)] = tris
-    return np.ascontiguousarray(out.reshape(-1, 8, 9).transpose(0, 2, 1))
-
-
 def stack_size(width: int, depth: int) -> int:
     need = (width - 1) * (depth + 1) + 1
     for s in STACK_SIZES:
@@ -398,7 +373,7 @@ def stack_size(width: int, depth: int) -> int:
 def trace_wide(dev, bufs, n_nodes: int, width: int, depth: int, origins, directions, tmin,
                tmax, any_hit=False, want_uv=True, count_steps=False, local=LOCAL_SIZE,
                kernel_seconds=None):
-    nodes_buf, tris_buf, prims_buf, tri8_buf = bufs
+    nodes_buf, tri8_buf, prims_buf = bufs
     o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax)
     n = len(o)
     defines = query_defines(any_hit, want_uv, count_steps, WIDTH=width,
@@ -408,7 +383,7 @@ def trace_wide(dev, bufs, n_nodes: int, width: int, depth: int, origins, directi
     k = dev.kernels("traverse_wide.cl", **defines)["trace_wide"]
     ob, db, tmin_b, tmax_b = ray_buffers(dev, o, d, tmin_a, tmax_a)
     out_b, s_b = result_buffers(dev, n, count_steps)
-    ev = dev.run(k, n, nodes_buf, n_nodes, tris_buf, tri8_buf, prims_buf, ob, db, n, tmin_b,
+    ev = dev.run(k, n, nodes_buf, n_nodes, tri8_buf, prims_buf, ob, db, n, tmin_b,
                  tmax_b, float(tmin_s), float(tmax_s), out_b, s_b, local=local)
     results = read_results(dev, out_b, s_b, n, count_steps, "wide traversal")
     if kernel_seconds is not None:

@@ -49,6 +49,17 @@ inline float4 vmax4(float4 a, float4 b) { return a > b ? a : b; }
 #define STREAM_STORE(v, p) (*(p) = (v))
 #endif
 
+/* The device triangle layout, read by both traversals and written by finalize
+ * (geometry.cl gather_triangles) and refit.cl: the leaf-ordered triangles in blocks of 8,
+ * each block 9 rows of 8 lanes, v0x v0y v0z v1x ... v2z (bvhcl.geometry.tri_blocks;
+ * padding lanes zero), so a leaf's triangles are tested 8 at a time with float8
+ * operations (leaf8.h). Component c of corner v of triangle k: */
+#define TRI8_ROWS 9
+inline size_t tri8_at(uint k, uint v, int c)
+{
+    return (size_t)(k >> 3) * (8 * TRI8_ROWS) + (uint)(8 * (3 * (int)v + c)) + (k & 7u);
+}
+
 /* Element i of a packed 3-vector array (vertices, faces, ray origins) by scalar loads:
  * PoCL 3.0 emits vload3 as an out-of-line call too (the refit gather ran ~20% faster
  * without it). */

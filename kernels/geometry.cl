@@ -53,16 +53,34 @@ kernel void gather_boxes(global const Box *boxes, global const uint *prim_order,
     STREAM_STORE(b.hi, &out[k].hi);
 }
 
-/* Vertices of face prim_order[k] as tris[3k .. 3k+2], the layout traversal reads. */
+/* Block b of tri8 (bvh.h's layout, which traversal reads): the faces prim_order[8b ..
+ * 8b + 7], zeros past n. One work-item per block, so each of its 9 rows is one whole
+ * float8, streamed (bvh.h STREAM_STORE): one work-item per slot wrote 9 scalars at a
+ * stride and took 6.5-8 ms on icosphere(8), this 4.6-4.9 (plain stores: 6.5). */
 kernel void gather_triangles(global const float *vertices, global const uint *faces,
-                             global const uint *prim_order, uint n, global float4 *tris)
+                             global const uint *prim_order, uint n, global float8 *tri8)
 {
-    uint k = get_global_id(0);
-    if (k >= n) return;
-    uint3 f = load_face(faces, prim_order[k]);
-    STREAM_STORE(load_point(vertices, f.x), tris + 3 * k);
-    STREAM_STORE(load_point(vertices, f.y), tris + 3 * k + 1);
-    STREAM_STORE(load_point(vertices, f.z), tris + 3 * k + 2);
+    uint b = get_global_id(0);
+    if (b >= (n + 7) / 8) return;
+    float4 A[8], B[8], C[8];
+    for (uint j = 0; j < 8; ++j) {
+        uint k = 8 * b + j;
+        A[j] = B[j] = C[j] = (float4)(0.0f);
+        if (k < n) {
+            uint3 f = load_face(faces, prim_order[k]);
+            A[j] = load_point(vertices, f.x);
+            B[j] = load_point(vertices, f.y);
+            C[j] = load_point(vertices, f.z);
+        }
+    }
+    global float8 *q = tri8 + (size_t)b * TRI8_ROWS;
+#define TRI8_ROW(V, c) (float8)(V[0].c, V[1].c, V[2].c, V[3].c, V[4].c, V[5].c, V[6].c, V[7].c)
+    STREAM_STORE(TRI8_ROW(A, x), q + 0); STREAM_STORE(TRI8_ROW(A, y), q + 1);
+    STREAM_STORE(TRI8_ROW(A, z), q + 2); STREAM_STORE(TRI8_ROW(B, x), q + 3);
+    STREAM_STORE(TRI8_ROW(B, y), q + 4); STREAM_STORE(TRI8_ROW(B, z), q + 5);
+    STREAM_STORE(TRI8_ROW(C, x), q + 6); STREAM_STORE(TRI8_ROW(C, y), q + 7);
+    STREAM_STORE(TRI8_ROW(C, z), q + 8);
+#undef TRI8_ROW
 }
 
 /* ---- Morton codes ---------------------------------------------------------------

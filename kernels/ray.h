@@ -64,21 +64,21 @@ inline bool box_hit(global const float4 *nodes4, uint node, const Ray *r, float 
     return n <= f;
 }
 
-/* Watertight ray/triangle test (Woop, Benthin, Wald 2013). tris holds 12 floats per
- * triangle (three float4 vertices), read by component so the ray's axis permutation
- * costs no branches. Accepts tmin <= t < tmax. */
-ALWAYS_INLINE bool tri_hit(global const float *tris, uint k, const Ray *r, float tmin, float tmax,
+/* Watertight ray/triangle test (Woop, Benthin, Wald 2013) of triangle k of tri8, read
+ * by component so the ray's axis permutation costs no branches. Accepts
+ * tmin <= t < tmax. */
+ALWAYS_INLINE bool tri_hit(global const float *tri8, uint k, const Ray *r, float tmin, float tmax,
                     float *t_out, float *u_out, float *v_out)
 {
-    global const float *p = tris + 12 * k;
     float ox = comp(r->org, r->kx), oy = comp(r->org, r->ky), oz = comp(r->org, r->kz);
-    float Az = p[r->kz] - oz, Bz = p[4 + r->kz] - oz, Cz = p[8 + r->kz] - oz;
-    float Ax = (p[r->kx] - ox) - r->sx * Az;
-    float Ay = (p[r->ky] - oy) - r->sy * Az;
-    float Bx = (p[4 + r->kx] - ox) - r->sx * Bz;
-    float By = (p[4 + r->ky] - oy) - r->sy * Bz;
-    float Cx = (p[8 + r->kx] - ox) - r->sx * Cz;
-    float Cy = (p[8 + r->ky] - oy) - r->sy * Cz;
+    float Az = tri8[tri8_at(k, 0, r->kz)] - oz, Bz = tri8[tri8_at(k, 1, r->kz)] - oz;
+    float Cz = tri8[tri8_at(k, 2, r->kz)] - oz;
+    float Ax = (tri8[tri8_at(k, 0, r->kx)] - ox) - r->sx * Az;
+    float Ay = (tri8[tri8_at(k, 0, r->ky)] - oy) - r->sy * Az;
+    float Bx = (tri8[tri8_at(k, 1, r->kx)] - ox) - r->sx * Bz;
+    float By = (tri8[tri8_at(k, 1, r->ky)] - oy) - r->sy * Bz;
+    float Cx = (tri8[tri8_at(k, 2, r->kx)] - ox) - r->sx * Cz;
+    float Cy = (tri8[tri8_at(k, 2, r->ky)] - oy) - r->sy * Cz;
     float U = Cx * By - Cy * Bx;
     float V = Ax * Cy - Ay * Cx;
     float W = Bx * Ay - By * Ax;

@@ -38,25 +38,17 @@ inline void refit_inner_node(global float4 *n4, uint k)
     handoff_store_float4(n4 + 2 * k + 1, (float4)(hi.xyz, b.w));
 }
 
-/* The face in slot s (slot_faces = faces in leaf order): corners into tris[3s .. 3s+2]
- * (the layout of gather_triangles, which traversal reads) and into the running box;
- * with a tri8 (wide trees; binary ones pass 0, which the compiler folds away), also into
- * the wide traversal's blocks (bvhcl.wide.tri_blocks: per block of 8 slots, 9 rows
- * v0x v0y v0z v1x ... v2z of 8 lanes). */
+/* The face in slot s (slot_faces = faces in leaf order): corners into slot s of tri8
+ * (bvh.h's layout, gather_triangles', which traversal reads) and into the running box. */
 inline void gather_slot(uint s, global const float *vertices, global const uint *slot_faces,
-                        global float4 *tris, float4 *lo, float4 *hi, global float *tri8)
+                        global float *tri8, float4 *lo, float4 *hi)
 {
     uint3 f = load_face(slot_faces, s);
     float4 a = load_point(vertices, f.x), b = load_point(vertices, f.y), c = load_point(vertices, f.z);
-    tris[3 * s + 0] = a;
-    tris[3 * s + 1] = b;
-    tris[3 * s + 2] = c;
-    if (tri8) {
-        global float *t8 = tri8 + (size_t)(s >> 3) * 72 + (s & 7);
-        t8[0] = a.x; t8[8] = a.y; t8[16] = a.z;
-        t8[24] = b.x; t8[32] = b.y; t8[40] = b.z;
-        t8[48] = c.x; t8[56] = c.y; t8[64] = c.z;
-    }
+    global float *t8 = tri8 + tri8_at(s, 0, 0);
+    t8[0] = a.x; t8[8] = a.y; t8[16] = a.z;
+    t8[24] = b.x; t8[32] = b.y; t8[40] = b.z;
+    t8[48] = c.x; t8[56] = c.y; t8[64] = c.z;
     *lo = vmin4(*lo, vmin4(vmin4(a, b), c));
     *hi = vmax4(*hi, vmax4(vmax4(a, b), c));
 }
@@ -64,27 +56,27 @@ inline void gather_slot(uint s, global const float *vertices, global const uint 
 /* The box of the leaf holding slots [first, first + count), regathering their
  * triangles. */
 inline void leaf_box(uint first, uint count, global const float *vertices,
-                     global const uint *slot_faces, global float4 *tris, float4 *lo, float4 *hi)
+                     global const uint *slot_faces, global float *tri8, float4 *lo, float4 *hi)
 {
     *lo = (float4)(INFINITY);
     *hi = (float4)(-INFINITY);
     for (uint j = 0; j < LEAF_UNROLL; ++j)
-        if (j < count) gather_slot(first + j, vertices, slot_faces, tris, lo, hi, 0);
+        if (j < count) gather_slot(first + j, vertices, slot_faces, tri8, lo, hi);
     for (uint j = LEAF_UNROLL; j < count; ++j)
-        gather_slot(first + j, vertices, slot_faces, tris, lo, hi, 0);
+        gather_slot(first + j, vertices, slot_faces, tri8, lo, hi);
 }
 
 /* Leaves list[begin + i]: regather their faces and take the exact min/max of the
  * corners. */
 kernel void refit_leaves(global const uint *list, uint begin, uint n,
                          global const float *vertices, global const uint *slot_faces,
-                         global Node *nodes, global float4 *tris)
+                         global Node *nodes, global float *tri8)
 {
     uint i = get_global_id(0);
     if (i >= n) return;
     uint k = list[begin + i];
     float4 lo, hi;
-    leaf_box(nodes[k].first, nodes[k].count, vertices, slot_faces, tris, &lo, &hi);
+    leaf_box(nodes[k].first, nodes[k].count, vertices, slot_faces, tri8, &lo, &hi);
     store_box(nodes + k, lo, hi);
 }
 
@@ -96,14 +88,14 @@ kernel void refit_leaves(global const uint *list, uint begin, uint n,
  * all zero before every walk. */
 kernel void refit_walk(global const uint *leaves, uint n, global const float *vertices,
                        global const uint *slot_faces, global const uint *parent,
-                       global uint *visits, global float4 *n4, global float4 *tris)
+                       global uint *visits, global float4 *n4, global float *tri8)
 {
     uint i = get_global_id(0);
     if (i >= n) return;
     uint k = leaves[i];
     float4 a = handoff_load_float4(n4 + 2 * k), b = handoff_load_float4(n4 + 2 * k + 1);
     float4 lo, hi;
-    leaf_box(as_uint(a.w), as_uint(b.w), vertices, slot_faces, tris, &lo, &hi);
+    leaf_box(as_uint(a.w), as_uint(b.w), vertices, slot_faces, tri8, &lo, &hi);
     handoff_store_float4(n4 + 2 * k, (float4)(lo.xyz, a.w));
     handoff_store_float4(n4 + 2 * k + 1, (float4)(hi.xyz, b.w));
     for (uint p = parent[k]; p != INVALID_INDEX; p = parent[p]) {
@@ -147,14 +139,14 @@ kernel void refit_inner_run(global const uint *list, uint levels_at, uint n_leve
 /* Wide nodes (W = WIDTH, DESIGN.md layout: lo_x[W] lo_y[W] lo_z[W] hi_x[W] hi_y[W]
  * hi_z[W] child[W] count[W], 32 W bytes), addressed as 8 W words so this needs no
  * struct. list[begin + i], all on one level: every slot's box again, leaf slots from
- * their faces (regathering their triangles, into tris and tri8),
+ * their faces (regathering their triangles into tri8),
  * inner slots as the union of the child node's valid slots (one level deeper, done
  * already). */
 #define WORDS (8 * WIDTH)
 
 kernel void refit_wide(global const uint *list, uint begin, uint n,
                        global const float *vertices, global const uint *slot_faces,
-                       global float *wnodes, global float4 *tris, global float *tri8)
+                       global float *wnodes, global float *tri8)
 {
     uint i = get_global_id(0);
     if (i >= n) return;
@@ -167,7 +159,7 @@ kernel void refit_wide(global const uint *list, uint begin, uint n,
         float4 lo = (float4)(INFINITY), hi = (float4)(-INFINITY);
         if (cnt > 0) {
             for (uint s = c; s < c + cnt; ++s)
-                gather_slot(s, vertices, slot_faces, tris, &lo, &hi, tri8);
+                gather_slot(s, vertices, slot_faces, tri8, &lo, &hi);
         } else {
             global const float *cn = wnodes + (size_t)c * WORDS;
             global const uint *cc = (global const uint *)(cn + 6 * WIDTH);

@@ -4,9 +4,9 @@
  * Closest hit visits children near to far: leaf children are intersected at once,
  * nearest first; inner children go on the stack farthest first, the nearest is next.
  * Ray setup is ray.h's (shared with traverse.cl), the slab test has box_hit's
- * semantics, and leaves run tri_hit's watertight arithmetic on 8 triangles at once
- * (leaf_hit, over tri8: leaf-ordered triangles in SoA blocks of 8), so hits are the
- * binary traversal's up to ties between triangles at equal t.
+ * semantics, and leaves run leaf8.h's leaf_hit (tri_hit's watertight arithmetic on 8
+ * triangles at once) as in the binary traversal, so hits are the binary traversal's up
+ * to ties between triangles at equal t in different leaves.
  * Options: WANT_UV, COUNT_STEPS, STACK_SIZE (>= (WIDTH-1) * (depth+1) + 1). Results:
  * ray.h's store_result, as the binary traversal's.
  *
@@ -16,6 +16,7 @@
 #pragma OPENCL FP_CONTRACT OFF  /* watertightness: no fused multiply-adds */
 #include "bvh.h"
 #include "ray.h"
+#include "leaf8.h"
 
 #ifndef WIDTH
 #define WIDTH 8
@@ -51,31 +52,6 @@ typedef int4 intW;
 HREDUCE(hmin, OP_MIN)
 HREDUCE(hmax, OP_MAX)
 
-/* Lane bits of a comparison mask (lanes 0 or -1): bit j set where lane j is. On x86
- * (PoCL compiles for the host, with its feature macros) one movmskps reads the sign
- * bits; elsewhere an AND with the lane bits and an OR reduction, which LLVM compiles
- * to ~7 shuffles and ORs (BVH8 random rays on Sponza 7.2-7.3 -> 7.8-8.2 Mrays/s with the
- * former; Oclgrind and other devices take the latter). */
-#if defined(__clang__) && defined(__AVX__)
-#define MASK8(m) ((uint)__builtin_ia32_movmskps256(as_float8(m)))
-#define MASK4(m) ((uint)__builtin_ia32_movmskps(as_float4(m)))
-#else
-inline uint mask8_bits(int8 m)
-{
-    uint8 v = as_uint8(m) & (uint8)(1, 2, 4, 8, 16, 32, 64, 128);
-    uint4 a = v.lo | v.hi;
-    uint2 b = a.lo | a.hi;
-    return b.x | b.y;
-}
-inline uint mask4_bits(int4 m)
-{
-    uint4 v = as_uint4(m) & (uint4)(1, 2, 4, 8);
-    uint2 b = v.lo | v.hi;
-    return b.x | b.y;
-}
-#define MASK8(m) mask8_bits(m)
-#define MASK4(m) mask4_bits(m)
-#endif
 #if WIDTH == 8
 #define MASKW(m) MASK8(m)
 #else
@@ -92,110 +68,13 @@ inline uintW dist_keys(floatW t)
     return (ord & (uintW)(~LANE_MASK)) | LANES;
 }
 
-/* set bits of an 8-bit mask (popcount is an out-of-line call on PoCL) */
-inline uint bit_count8(uint b)
-{
-    b = b - ((b >> 1) & 0x55u);
-    b = (b & 0x33u) + ((b >> 2) & 0x33u);
-    return (b + (b >> 4)) & 0x0Fu;
-}
-
 inline float key_dist(uint k)
 {
     k &= ~LANE_MASK;
     return as_float((k & 0x80000000u) ? (k & 0x7FFFFFFFu) : ~k);
 }
 
-/* Watertight test of one leaf's triangles, 8 at a time: tri_hit's arithmetic lane by
- * lane (same operations, same order, FP_CONTRACT off, so each lane's U, V, W, T and det
- * are bit-identical to tri_hit's). tri8 holds the leaf-ordered triangles in blocks of 8
- * as 9 float8 (v0x v0y v0z v1x ... v2z); a leaf [first, first + count) spans whole or
- * partial blocks, masked. Lanes on an edge in float (U, V or W == 0) are decided by
- * tri_hit itself (its fp64 rule). Closest hit: the nearest accepted lane (ties: lowest
- * index), as tri_hit's loop would pick up to ties of equal t. Returns true on a hit. */
-ALWAYS_INLINE bool leaf_hit(global const float8 *tri8, global const float *tris, uint first,
-                     uint count, const Ray *r, float tmin, float *best, int *best_k,
-                     float *bu, float *bv, uint *n_tested)
-{
-    const float ox = comp(r->org, r->kx), oy = comp(r->org, r->ky), oz = comp(r->org, r->kz);
-    const float8 vox = (float8)(ox), voy = (float8)(oy), voz = (float8)(oz);
-    const float8 vsx = (float8)(r->sx), vsy = (float8)(r->sy), vsz = (float8)(r->sz);
-    const int8 lanes = (int8)(0, 1, 2, 3, 4, 5, 6, 7);
-    bool any = false;
-    uint end = first + count;
-    for (uint b = first >> 3; 8 * b < end; ++b) {
-        global const float8 *q = tri8 + (size_t)b * 9;
-        int8 idx = (int8)(8 * b) + lanes;
-        int8 in = (idx >= (int8)((int)first)) & (idx < (int8)((int)end));
-        float8 Az = q[r->kz] - voz, Bz = q[3 + r->kz] - voz, Cz = q[6 + r->kz] - voz;
-        float8 Ax = (q[r->kx] - vox) - vsx * Az;
-        float8 Ay = (q[r->ky] - voy) - vsy * Az;
-        float8 Bx = (q[3 + r->kx] - vox) - vsx * Bz;
-        float8 By = (q[3 + r->ky] - voy) - vsy * Bz;
-        float8 Cx = (q[6 + r->kx] - vox) - vsx * Cz;
-        float8 Cy = (q[6 + r->ky] - voy) - vsy * Cz;
-        float8 U = Cx * By - Cy * Bx;
-        float8 V = Ax * Cy - Ay * Cx;
-        float8 W = Bx * Ay - By * Ax;
-        const float8 zero = (float8)(0.0f);
-#ifdef HAVE_FP64
-        int8 edge = in & ((U == zero) | (V == zero) | (W == zero));
-        in &= ~edge;
-#endif
-        int8 ok = in & ~(((U < zero) | (V < zero) | (W < zero)) & ((U > zero) | (V > zero) | (W > zero)));
-        float8 det = U + V + W;
-        ok &= det != zero;
-        float8 T = U * (vsz * Az) + V * (vsz * Bz) + W * (vsz * Cz);
-        int8 flip = det < zero;
-        det = flip ? -det : det;
-        T = flip ? -T : T;
-        ok &= ~((T < (float8)(tmin) * det) | (T >= (float8)(*best) * det));
-        *n_tested += (uint)bit_count8(MASK8(in));
-        if (MASK8(ok)) {
-            float8 inv_det = (float8)(1.0f) / det;
-            float8 t = T * inv_det;
-            float8 tm = ok ? t : (float8)(INFINITY);
-            float4 m4 = OP_MIN(tm.lo, tm.hi);
-            float2 m2 = OP_MIN(m4.lo, m4.hi);
-            float m = OP_MIN(m2.x, m2.y);
-            uint bits = MASK8(ok & (tm == (float8)(m)));
-            uint j = bit_count8((bits & (0u - bits)) - 1u);     /* lowest set lane */
-            float8 sgn = (U + V + W) < zero ? (float8)(-1.0f) : (float8)(1.0f);
-            int8 pick = lanes == (int8)((int)j);        /* other lanes may be inf/NaN */
-            float8 uu = pick ? sgn * V * inv_det : zero, vv = pick ? sgn * W * inv_det : zero;
-            float4 u4 = uu.lo + uu.hi, v4 = vv.lo + vv.hi;
-            float2 u2 = u4.lo + u4.hi, v2 = v4.lo + v4.hi;
-            *best = m;
-            *best_k = (int)(8 * b + j);
-            *bu = u2.x + u2.y;
-            *bv = v2.x + v2.y;
-            any = true;
-#ifdef ANY_HIT
-            return true;
-#endif
-        }
-#ifdef HAVE_FP64
-        uint eb = MASK8(edge);
-        for (uint j = 0; eb && j < 8; ++j) {
-            if (!(eb & (1u << j))) continue;
-            eb &= ~(1u << j);
-            float t, u, v;
-            *n_tested += 1;
-            if (tri_hit(tris, 8 * b + j, r, tmin, *best, &t, &u, &v)) {
-                *best = t; *best_k = (int)(8 * b + j); *bu = u; *bv = v;
-                any = true;
-#ifdef ANY_HIT
-                return true;
-#endif
-            }
-        }
-#endif
-    }
-    return any;
-}
-
-kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const float *tris,
-                       global const float8 *tri8,
+kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const float8 *tri8,
                        global const uint *prim_ids, global const float *origins,
                        global const float *directions, uint n_rays,
                        global const float *tmin_arr, global const float *tmax_arr,
@@ -256,7 +135,7 @@ kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const f
             if (!(leaf_bits & (1u << j))) continue;
             leaf_bits &= ~(1u << j);
             float bu_, bv_;
-            leaf_hit(tri8, tris, pc[j], pc[WIDTH + j], &ray, tmin, &best, &best_k, &bu_, &bv_,
+            leaf_hit(tri8, pc[j], pc[WIDTH + j], &ray, tmin, &best, &best_k, &bu_, &bv_,
                      &steps_tris);
             if (best_k >= 0) break;
         }
@@ -283,7 +162,7 @@ kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const f
                 if (key == KEY_NONE || key_dist(key) > best) break;
                 uint j = key & LANE_MASK;
                 lk = LANES == (uintW)(j) ? (uintW)(KEY_NONE) : lk;
-                leaf_hit(tri8, tris, pc[j], pc[WIDTH + j], &ray, tmin, &best, &best_k, &bu, &bv,
+                leaf_hit(tri8, pc[j], pc[WIDTH + j], &ray, tmin, &best, &best_k, &bu, &bv,
                          &steps_tris);
             }
         }

@@ -7,7 +7,7 @@ import pytest
 import bvhcl
 from bvhcl import animation, rays, scenes
 from bvhcl.refit import changed_faces
-from bvhcl.wide import tri_blocks
+from bvhcl.geometry import tri8_bytes, tri_blocks
 from bvhcl.reference import EmbreeReference, compare_hits
 
 from helpers import check_build
@@ -23,7 +23,7 @@ def small_animations():
 
 def snapshot(bvh):
     dev, (nb, tb, pb) = bvh._device_buffers()
-    tris = dev.read(tb, np.float32, 12 * len(bvh.prim_ids))
+    tris = dev.read(tb, np.float32, tri8_bytes(len(bvh.prim_ids)) // 4)
     return bvh.nodes.tobytes(), tris.tobytes(), bvh.mesh
 
 
@@ -241,8 +241,8 @@ def test_refit_after_collapse_keeps_the_wide_trees_triangles():
     wide = bvh.collapse(8)
     bvh.refit(mesh.vertices * np.float32(0.5))
     dev, (nb, tb, pb) = wide._device_buffers()
-    got = dev.read(tb, np.float32, 12 * mesh.n_faces).reshape(-1, 3, 4)[:, :, :3]
-    assert np.array_equal(got, v1[mesh.faces[wide.prim_ids]])
+    want = tri_blocks(v1[mesh.faces[wide.prim_ids]])
+    assert dev.read(tb, np.float32, want.size).tobytes() == want.tobytes()
     frame1 = bvhcl.Mesh(v1, mesh.faces)
     ref = EmbreeReference(frame1)
     o, d = rays.random_rays(frame1, 2000, seed=5)
@@ -331,14 +331,13 @@ def test_wide_refit(method, width):
     v2[:40] += 0.05
     full = bvhcl.build(anim.mesh, method=method).collapse(width).refit(v2)
     part = bvhcl.build(anim.mesh, method=method).collapse(width)
-    part.intersect(*rays.camera_rays(anim.mesh, 4, 4))   # its tri8 blocks exist before the refit
+    part.intersect(*rays.camera_rays(anim.mesh, 4, 4))   # its triangles on the device first
     part.refit(v2, changed=changed_faces(anim.mesh, v2))
     assert part.nodes.tobytes() == full.nodes.tobytes()
-    for t in (part, full):       # the refit rewrote the wide traversal's blocks on the device
-        dev = t._device
-        assert t._tri8_key == (t.mesh, t._buffers)          # no host rebuild pending
-        got = dev.read(t._tri8, np.float32, len(tri_blocks(t._leaf_triangles()).ravel()))
-        assert got.tobytes() == tri_blocks(t._leaf_triangles()).tobytes()
+    for t in (part, full):       # the refit rewrote the traversal's triangle blocks on the device
+        want = tri_blocks(t._leaf_triangles())
+        got = t._device.read(t._buffers[1], np.float32, want.size)
+        assert got.tobytes() == want.tobytes()
     assert wide.refit(anim.mesh.vertices).nodes.tobytes() == bvh.collapse(width).nodes.tobytes()
     with pytest.raises(ValueError, match="vertices"):
         wide.refit(v[:-1])
