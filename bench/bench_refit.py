@@ -179,7 +179,8 @@ def animation_tables(results, method, quick):
         tot = {p: sum(per[p]["update"]) + sum(per[p]["trace"]) for p in POLICIES}
         best = min(tot.values())
         for p in POLICIES:
-            md.append(f"| {name} | {anim.mesh.n_faces:,} | {p} | {dyns[p].rebuilds} | "
+            kept = f" ({dyns[p].kept} kept the refit)" if dyns[p].kept else ""
+            md.append(f"| {name} | {anim.mesh.n_faces:,} | {p} | {dyns[p].rebuilds}{kept} | "
                       f"{sum(per[p]['update']):.2f} | {sum(per[p]['trace']):.2f} | {tot[p]:.2f} | "
                       f"{np.mean(per[p]['sah']):.2f} | {tot[p] / best:.3f} |")
         ok = tot["auto"] <= 1.05 * best
@@ -189,7 +190,8 @@ def animation_tables(results, method, quick):
                         f"~{np.mean(emb_t) * anim.n_frames:.1f} s.")
     md.append("")
     md += verdicts
-    md.append("\n### Per frame (every 5th): SAH, update ms, trace ms; R = rebuilt that frame\n")
+    md.append("\n### Per frame (every 5th): SAH, update ms, trace ms; R = rebuilt that frame, "
+              "K = built but kept the refitted tree (lower SAH)\n")
     for name, (anim, per, dyns, _, _) in results.items():
         md.append(f"**{name}**\n")
         md.append("| frame | " + " | ".join(f"{p} SAH | {p} upd ms | {p} trace ms" for p in POLICIES) + " |")
@@ -197,12 +199,13 @@ def animation_tables(results, method, quick):
         for k in list(range(0, anim.n_frames, 5)) + [anim.n_frames - 1]:
             cells = []
             for p in POLICIES:
-                mark = " R" if per[p]["action"][k] == "rebuild" else ""
+                mark = {"rebuild": " R", "kept": " K"}.get(per[p]["action"][k], "")
                 cells += [f"{per[p]['sah'][k]:.2f}{mark}", f"{per[p]['update'][k]*1e3:.1f}",
                           f"{per[p]['trace'][k]*1e3:.0f}"]
             md.append(f"| {k} | " + " | ".join(cells) + " |")
-        acts = "".join("R" if a == "rebuild" else "." for a in per["auto"]["action"][1:])
-        md.append(f"\nauto's frames 1-59 (R rebuild, . refit): `{acts}`\n")
+        acts = "".join({"rebuild": "R", "kept": "K"}.get(a, ".") for a in per["auto"]["action"][1:])
+        md.append(f"\nauto's frames 1-59 (R rebuild, K built but kept the refitted tree, "
+                  f". refit): `{acts}`\n")
     return "\n".join(md) + "\n"
 
 

@@ -23,7 +23,10 @@ Policies
              minimises the average frame time, and rent-or-buy never pays more than
              twice the best fixed choice. When a single refit frame already costs more
              than a rebuild (violent motion) it rebuilds every frame, refitting every
-             8th frame to re-measure.
+             8th frame to re-measure. A rebuild's tree replaces the refitted one only
+             when its SAH is lower by more than KEEP_MARGIN; otherwise the new tree is
+             dropped (stats()["kept"], history action "kept") and the refitted one goes
+             on. Both trees are on the device for that comparison.
 """
 from __future__ import annotations
 
@@ -43,6 +46,13 @@ METHOD_PREFERENCE = ("lbvh", "ploc", "binned_sah", "sweep_sah", "midpoint")
 PROBE_SIDE = 128          # probe trace: 128 x 128 camera rays
 RETRY_EVERY = 8           # while rebuilding every frame, refit every 8th to re-measure
 EXPLORE_EVERY = 20        # rebuild (and re-measure the growth) at least every 20 frames
+# A rebuild's tree replaces the refitted one only when its SAH is lower by more than
+# this: fresh builds' SAH scatters by a percent or two from frame to frame, and a tree
+# that has refitted well keeps doing so (an LBVH built on a flat cloth stays within
+# 0.4% of a fresh build under 60 frames of waves; trees built on wavy frames lose
+# ~0.5% a frame: bench_refit's cloth traced 9-12% slower under `auto` than under
+# always-refit when every rebuild's tree was taken).
+KEEP_MARGIN = 0.02
 
 
 def default_method() -> str:
@@ -93,6 +103,7 @@ class DynamicBVH:
         self.build_options = build_options
         self.refits = 0
         self.rebuilds = 0
+        self.kept = 0                      # rebuilds whose tree lost to the refitted one
         self.frames = 0
         self.history: list[dict] = []      # per update: action, seconds (auto: sah, degradation)
         self._excess = 0.0                 # modelled extra trace seconds since the last build
@@ -107,19 +118,29 @@ class DynamicBVH:
             self._probe()
 
     # --- measurements ---------------------------------------------------------------
-    def _build(self, mesh):
+    def _build(self, mesh, rival_sah=None) -> bool:
+        """Builds a tree of `mesh`. rival_sah: the SAH of the current tree, refitted to
+        the same frame; it stays (and the new tree is dropped) unless the new one's SAH
+        is lower by more than KEEP_MARGIN. Returns whether the new tree was kept."""
         old = getattr(self, "bvh", None)
-        if old is not None:        # its device buffers go back to the pool for this build
+        if old is not None and rival_sah is None:   # its buffers go back to the pool first
             old._release_device_buffers()
         c0 = self.device.compile_seconds
         t0 = time.perf_counter()
-        self.bvh = build(mesh, method=self.method, device=self.device, **self.build_options)
+        new = build(mesh, method=self.method, device=self.device, **self.build_options)
         # the SAH at build the policy compares against, summed like every later frame's
         # (_sah), so an unmoved tree's ratio is exactly 1
-        self._sah0 = _sah(self.bvh)
+        self._sah0 = _sah(new)
         self._build_seconds = time.perf_counter() - t0 - (self.device.compile_seconds - c0)
         self._excess = 0.0
         self._since_build = 0
+        if rival_sah is not None and self._sah0 >= (1.0 - KEEP_MARGIN) * rival_sah:
+            new._release_device_buffers()
+            return False
+        if old is not None and rival_sah is not None:
+            old._release_device_buffers()
+        self.bvh = new
+        return True
 
     def _probe(self):
         o, d = raysets.camera_rays(self.bvh.mesh, PROBE_SIDE, PROBE_SIDE)
@@ -150,10 +171,14 @@ class DynamicBVH:
             v32 = check_vertices(mesh, vertices)
             refitted = None
             if self.policy == "auto" and self._since_build:
-                # refit first: its SAH against the fresh build's measures the degradation
+                # refit first: its SAH against the fresh build's measures the degradation,
+                # and the better of the two trees goes on (KEEP_MARGIN)
                 self.bvh.refit(v32, changed=changed)
                 refitted = (_sah(self.bvh), self._since_build + 1)
-            self._build(_with_vertices(mesh, v32))
+            if not self._build(_with_vertices(mesh, v32),
+                               rival_sah=refitted[0] if refitted else None):
+                action = "kept"
+                self.kept += 1
             self.rebuilds += 1
             if refitted is not None and self._sah0 > 0:
                 # unclipped: fresh builds' SAH scatters by a percent or two either way,
@@ -232,7 +257,7 @@ class DynamicBVH:
         (_sah), within ~1e-6 of bvh.stats()["sah"], bvh.sah_at_build, bvh.degradation."""
         sah, s0 = _sah(self.bvh), self._sah0
         return {"method": self.method, "policy": self.policy, "frames": self.frames,
-                "refits": self.refits, "rebuilds": self.rebuilds,
+                "refits": self.refits, "rebuilds": self.rebuilds, "kept": self.kept,
                 "sah": sah, "sah_at_build": s0,
                 "degradation": sah / s0 if s0 > 0 else 1.0, "growth": self._growth,
                 "build_seconds": self._build_seconds,

@@ -302,13 +302,40 @@ def test_dynamic_auto_refits_small_and_rebuilds_large():
     dyn = bvhcl.DynamicBVH(boom.mesh, rays_per_frame=10**8)
     for k in range(1, 10):
         dyn.update(boom.frame(k)).validate()
-        assert dyn.bvh.degradation < 1.5 or dyn.history[-1]["action"] == "refit"
+        assert dyn.bvh.degradation < 1.5 or dyn.history[-1]["action"] in ("refit", "kept")
     assert dyn.rebuilds >= 5, dyn.stats()
     # a degradation cap rebuilds regardless of ray counts
     dyn = bvhcl.DynamicBVH(boom.mesh, rays_per_frame=0, max_degradation=1.2)
     for k in range(1, 10):
         dyn.update(boom.frame(k))
     assert dyn.rebuilds >= 1
+
+
+def test_dynamic_keeps_a_refitted_tree_that_a_rebuild_does_not_beat():
+    """When auto rebuilds, the refitted tree stays unless the new one's SAH is lower by
+    more than KEEP_MARGIN: the rule itself, and on a cloth whose first (flat) tree refits
+    better than trees built on its waves, where kept trees must still be right."""
+    from bvhcl import dynamic
+    cloth = animation.cloth(16, frames=12)
+    dyn = bvhcl.DynamicBVH(cloth.mesh, method="lbvh", rays_per_frame=0)
+    first, s = dyn.bvh, dynamic._sah(dyn.bvh)
+    assert not dyn._build(cloth.mesh, rival_sah=s) and dyn.bvh is first      # a tie: kept
+    assert not dyn._build(cloth.mesh, rival_sah=s * (1 - dynamic.KEEP_MARGIN / 2))
+    assert dyn._build(cloth.mesh, rival_sah=s * (1 + 2 * dynamic.KEEP_MARGIN))
+    assert dyn.bvh is not first
+    # rebuild whenever the SAH rises at all: every rebuild frame compares the two trees
+    dyn = bvhcl.DynamicBVH(cloth.mesh, method="lbvh", rays_per_frame=0, max_degradation=1.0)
+    for k in range(1, 12):
+        v = cloth.frame(k)
+        before = dyn.bvh
+        dyn.update(v).validate()
+        act = dyn.history[-1]["action"]
+        assert (dyn.bvh is before) == (act in ("refit", "kept")), (k, act)
+        mesh = bvhcl.Mesh(v, cloth.mesh.faces)
+        o, d = rays.random_rays(mesh, 500, seed=k)
+        assert compare_hits(dyn.intersect(o, d), EmbreeReference(mesh).intersect(o, d))["mismatches"] == 0
+    st = dyn.stats()
+    assert st["kept"] >= 1 and st["rebuilds"] >= st["kept"], st
 
 
 @pytest.mark.parametrize("width", [4, 8])
