@@ -14,7 +14,7 @@ from .builders.auto import candidates as auto_candidates
 from .cost import CostModel, sah_cost
 from .device import Timer, get_device
 from .finalize import NODE_DTYPE, finalize
-from .geometry import tri_blocks, upload
+from .geometry import tri8_bytes, tri_blocks, upload
 from .mesh import Mesh, as_mesh
 from .synced import DeviceSyncedNodes
 
@@ -129,7 +129,7 @@ class BVH(DeviceSyncedNodes):
         depth = node_depths(nodes)
         degenerate = int(self.mesh.degenerate_mask().sum()) if self.mesh.n_faces else 0
         sizes, freq = np.unique(count[leaves], return_counts=True)
-        nbytes = nodes.nbytes + self.prim_ids.nbytes + 48 * len(self.prim_ids)
+        nbytes = nodes.nbytes + self.prim_ids.nbytes + tri8_bytes(len(self.prim_ids))
         return {
             "method": self.method,
             "prims": int(len(self.prim_ids)),

@@ -21,7 +21,7 @@ import numpy as np
 from .builders import LeafPolicy
 from .cost import CostModel, box_areas
 from .device import Timer, get_device
-from .geometry import tri_blocks
+from .geometry import tri8_bytes, tri_blocks
 from .mesh import Mesh
 from .synced import DeviceSyncedNodes
 from .prims import exclusive_scan
@@ -235,7 +235,7 @@ class WideBVH(DeviceSyncedNodes):
             "depth": self.depth,
             "leaf_size_max": int(counts.max()) if len(counts) else 0,
             "leaf_size_mean": float(counts.mean()) if len(counts) else 0.0,
-            "bytes": int(nd.nbytes + self.prim_ids.nbytes + 48 * len(self.prim_ids)),
+            "bytes": int(nd.nbytes + self.prim_ids.nbytes + tri8_bytes(len(self.prim_ids))),
             "node_bytes": int(nd.nbytes),
             "traversal_cost": self.cost.traversal_cost,
             "intersection_cost": self.cost.intersection_cost,
