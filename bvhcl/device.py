@@ -233,6 +233,27 @@ class Device:
                              hostbuf=a)
         return self.upload(a)
 
+    def write_view(self, array: np.ndarray) -> cl.Buffer:
+        """A buffer that one call's kernels write their results into, read back with
+        fetch(): on a CPU device the (contiguous) array itself (USE_HOST_PTR: no copy
+        out), elsewhere a pooled buffer."""
+        if self.is_cpu and array.nbytes:
+            return cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY | cl.mem_flags.USE_HOST_PTR,
+                             hostbuf=array)
+        return self.empty(array.nbytes)
+
+    def fetch(self, buf: cl.Buffer, array: np.ndarray, wait: bool = True):
+        """The contents of write_view(array)'s buffer into `array`: on a CPU device a map
+        and unmap (the queue's commands finish first; no copy), elsewhere a read. With
+        wait=False returns an event to wait on instead."""
+        if self.is_cpu and array.nbytes:
+            mapped, ev = cl.enqueue_map_buffer(self.queue, buf, cl.map_flags.READ, 0,
+                                               array.shape, array.dtype, is_blocking=True)
+            mapped.base.release(self.queue)
+            return None
+        ev = cl.enqueue_copy(self.queue, array, buf, is_blocking=wait)
+        return None if wait else ev
+
     def empty(self, nbytes: int) -> cl.Buffer:
         """A READ_WRITE buffer of at least nbytes, from the device's BufferPool
         (bvhcl.pool): contents undefined."""

@@ -4,7 +4,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-import pyopencl as cl
 
 from .device import Device
 
@@ -118,10 +117,10 @@ def trace(dev: Device, nodes_buf, n_nodes: int, tris_buf, prims_buf, depth: int,
         return miss_results(n, any_hit, count_steps)
     k = dev.kernels("traverse.cl", **defines)["trace"]
     ob, db, tmin_b, tmax_b = ray_buffers(dev, o, d, tmin_a, tmax_a)
-    out_b, s_b = result_buffers(dev, n, count_steps)
+    out = result_buffers(dev, n, count_steps)
     dev.run(k, n, nodes_buf, n_nodes, tris_buf, prims_buf, ob, db, n, tmin_b, tmax_b,
-            float(tmin_s), float(tmax_s), out_b, s_b, local=LOCAL_SIZE)
-    return read_results(dev, out_b, s_b, n, count_steps, "traversal")
+            float(tmin_s), float(tmax_s), *out[1], local=LOCAL_SIZE)
+    return read_results(dev, out, n, "traversal")
 
 
 def ray_buffers(dev: Device, o, d, tmin_a, tmax_a):
@@ -132,24 +131,25 @@ def ray_buffers(dev: Device, o, d, tmin_a, tmax_a):
 
 
 def result_buffers(dev: Device, n: int, count_steps: bool):
-    """Pooled outputs of a trace kernel: one float4 per ray (ray.h's store_result), and
-    two step counters per ray when asked for."""
-    return dev.empty(16 * n), (dev.empty(8 * n) if count_steps else None)
-
-
-def read_results(dev: Device, out_b, s_b, n: int, count_steps: bool, what: str):
-    """(t, prim, u, v, steps) of n rays from result_buffers, read with one wait (every
-    host sync costs ~60-90 us on PoCL). RuntimeError if a ray overflowed its stack."""
-    packed = np.empty((n, 4), np.float32)
+    """Outputs of a trace kernel, host arrays and their device buffers (Device.write_view:
+    on a CPU the kernel writes into the arrays themselves): four planes of n floats
+    (ray.h's store_result: t, prim, u, v), and two step counters per ray when asked for."""
+    planes = np.empty((4, n), np.float32)
     steps = np.zeros((n, 2), np.uint32) if count_steps else None
-    pending = cl.enqueue_copy(dev.queue, packed, out_b, is_blocking=not count_steps)
-    if count_steps:
-        cl.enqueue_copy(dev.queue, steps, s_b)
-        pending.wait()
-    out_prim = np.ascontiguousarray(packed[:, 1]).view(np.int32)
+    return (planes, steps), (dev.write_view(planes), dev.write_view(steps) if count_steps else None)
+
+
+def read_results(dev: Device, out, n: int, what: str):
+    """(t, prim, u, v, steps) of n rays from result_buffers' (arrays, buffers), with one
+    wait (every host sync costs ~60-90 us on PoCL). RuntimeError if a ray overflowed its
+    stack."""
+    (planes, steps), (out_b, s_b) = out
+    pending = dev.fetch(out_b, planes, wait=steps is None)
+    if steps is not None:
+        dev.fetch(s_b, steps)
+        if pending is not None:
+            pending.wait()
+    out_t, out_prim, out_u, out_v = planes[0], planes[1].view(np.int32), planes[2], planes[3]
     if (out_prim == -2).any():
         raise RuntimeError(f"{what} stack overflow: the tree is deeper than its recorded depth")
-    out_t = np.ascontiguousarray(packed[:, 0])
-    out_u = np.ascontiguousarray(packed[:, 2])
-    out_v = np.ascontiguousarray(packed[:, 3])
     return out_t, out_prim, out_u, out_v, steps

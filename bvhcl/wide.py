@@ -382,10 +382,10 @@ def trace_wide(dev, bufs, n_nodes: int, width: int, depth: int, origins, directi
         return miss_results(n, any_hit, count_steps)
     k = dev.kernels("traverse_wide.cl", **defines)["trace_wide"]
     ob, db, tmin_b, tmax_b = ray_buffers(dev, o, d, tmin_a, tmax_a)
-    out_b, s_b = result_buffers(dev, n, count_steps)
+    out = result_buffers(dev, n, count_steps)
     ev = dev.run(k, n, nodes_buf, n_nodes, tri8_buf, prims_buf, ob, db, n, tmin_b,
-                 tmax_b, float(tmin_s), float(tmax_s), out_b, s_b, local=local)
-    results = read_results(dev, out_b, s_b, n, count_steps, "wide traversal")
+                 tmax_b, float(tmin_s), float(tmax_s), *out[1], local=local)
+    results = read_results(dev, out, n, "wide traversal")
     if kernel_seconds is not None:
         kernel_seconds.append((ev.profile.end - ev.profile.start) * 1e-9)
     return results

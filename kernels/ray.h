@@ -105,13 +105,15 @@ ALWAYS_INLINE bool tri_hit(global const float *tri8, uint k, const Ray *r, float
     return true;
 }
 
-/* One ray's result as both traversals return it: one float4 (t, prim as int bits, u,
- * v), so the host reads all results with one command. A miss is (inf, -1, 0, 0); any
- * hit (ANY_HIT) stores 1 or 0 as prim; a stack overflow stores prim = -2 rather than
- * lose hits silently. + 0.0f: a hit exactly at the origin reports t = +0, never -0. */
-inline void store_result(global float4 *out, global uint *out_steps, uint i, int best_k,
-                         float best, global const uint *prim_ids, bool overflow, float bu,
-                         float bv, uint steps_nodes, uint steps_tris)
+/* Ray i's result as both traversals return it, in four planes of n_rays values each
+ * (t, prim as int bits, u, v), so the host reads all results with one command and hands
+ * the planes out as they are (interleaved per ray, splitting them cost the host ~0.6 ms
+ * per 262k rays). A miss is (inf, -1, 0, 0); any hit (ANY_HIT) stores 1 or 0 as prim; a
+ * stack overflow stores prim = -2 rather than lose hits silently. + 0.0f: a hit exactly
+ * at the origin reports t = +0, never -0. */
+inline void store_result(global float *out, global uint *out_steps, uint i, uint n_rays,
+                         int best_k, float best, global const uint *prim_ids, bool overflow,
+                         float bu, float bv, uint steps_nodes, uint steps_tris)
 {
 #ifdef ANY_HIT
     int prim = best_k >= 0 ? 1 : 0;
@@ -122,7 +124,10 @@ inline void store_result(global float4 *out, global uint *out_steps, uint i, int
     bu = 0.0f;
     bv = 0.0f;
 #endif
-    out[i] = (float4)(best_k >= 0 ? best + 0.0f : INFINITY, as_float(overflow ? -2 : prim), bu, bv);
+    out[i] = best_k >= 0 ? best + 0.0f : INFINITY;
+    out[n_rays + i] = as_float(overflow ? -2 : prim);
+    out[2 * (size_t)n_rays + i] = bu;
+    out[3 * (size_t)n_rays + i] = bv;
 #ifdef COUNT_STEPS
     out_steps[2 * i] = steps_nodes;
     out_steps[2 * i + 1] = steps_tris;

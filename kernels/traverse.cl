@@ -54,7 +54,7 @@ kernel void trace(global const float4 *nodes4, uint n_nodes, global const float8
                   global const uint *prim_ids, global const float *origins,
                   global const float *directions, uint n_rays, global const float *tmin_arr,
                   global const float *tmax_arr, float tmin_s, float tmax_s,
-                  global float4 *out, global uint *out_steps)
+                  global float *out, global uint *out_steps)
 {
     uint i = get_global_id(0);
     if (i >= n_rays) return;
@@ -111,6 +111,6 @@ kernel void trace(global const float4 *nodes4, uint n_nodes, global const float8
         }
         if (active) fc = (uint2)(as_uint(nodes4[2 * node].w), as_uint(nodes4[2 * node + 1].w));
     }
-    store_result(out, out_steps, i, best_k, best, prim_ids, overflow, bu, bv, steps_nodes,
+    store_result(out, out_steps, i, n_rays, best_k, best, prim_ids, overflow, bu, bv, steps_nodes,
                  steps_tris);
 }

@@ -78,7 +78,7 @@ kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const f
                        global const uint *prim_ids, global const float *origins,
                        global const float *directions, uint n_rays,
                        global const float *tmin_arr, global const float *tmax_arr,
-                       float tmin_s, float tmax_s, global float4 *out, global uint *out_steps)
+                       float tmin_s, float tmax_s, global float *out, global uint *out_steps)
 {
     uint i = get_global_id(0);
     if (i >= n_rays) return;
@@ -194,6 +194,6 @@ kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const f
             if (stack_t[sp] <= best) { node = stack_node[sp]; active = true; break; }
         }
     }
-    store_result(out, out_steps, i, best_k, best, prim_ids, overflow, bu, bv, steps_nodes,
+    store_result(out, out_steps, i, n_rays, best_k, best, prim_ids, overflow, bu, bv, steps_nodes,
                  steps_tris);
 }
