@@ -8,8 +8,8 @@ the wide trees. Writes bench/results/wide.md.
 
 Rays/s are end to end through the public API (bvh.intersect / .occluded: input checks,
 copies, kernel, read-back; embreex through bvhcl.reference.EmbreeReference), medians
-of --reps runs after a warm-up; "kernel" columns are the device-profiled trace kernel
-alone. Compile time is excluded (warm-up)."""
+of --reps runs after a warm-up, interleaved between Embree and the layouts; "kernel"
+columns are the device-profiled trace kernel alone (median of the same runs). Compile time is excluded (warm-up)."""
 from __future__ import annotations
 
 import argparse
@@ -48,14 +48,29 @@ def all_meshes():
     return sorted({p.stem for p in MESH_DIR.glob("*") if p.suffix in (".ply", ".obj", ".stl")})
 
 
-def timed(fn, reps):
-    out = fn()                                   # warm-up (and compile)
-    ts = []
+class Timed:
+    def __init__(self, result, kernel_seconds):
+        self.result, self.kernel_seconds = result, kernel_seconds
+
+
+def timed_together(fns, reps):
+    """Each fn's result (from its warm-up, which also compiles) and median seconds, the
+    runs interleaved round-robin so that the machine's drift (other tenants: a layout's
+    five back-to-back runs could all land in one burst) hits every fn alike. A fn that
+    returns a Timed(result, kernel seconds) also gets its median kernel seconds."""
+    outs = [fn() for fn in fns]
+    ts = [[] for _ in fns]
+    ks = [[] for _ in fns]
     for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return out, statistics.median(ts)
+        for fn, t, k in zip(fns, ts, ks):
+            t0 = time.perf_counter()
+            r = fn()
+            t.append(time.perf_counter() - t0)
+            if isinstance(r, Timed):
+                k.append(r.kernel_seconds)
+    outs = [o.result if isinstance(o, Timed) else o for o in outs]
+    return outs, [statistics.median(t) for t in ts], \
+        [statistics.median(k) if k else None for k in ks]
 
 
 def bench_scene(name, args):
@@ -83,26 +98,28 @@ def bench_scene(name, args):
         if n == 0:
             continue
         row = {"scene": name, "tris": mesh.n_faces, "kind": kind, "rays": n}
-        if any_hit:
-            want, te = timed(lambda: ref.occluded(o, d, tmin, tmax), args.reps)
-            got, tb = timed(lambda: bvh.occluded(o, d, tmin, tmax), args.reps)
-            row["binary mismatches"] = int((got != want).sum())
-        else:
-            want, te = timed(lambda: ref.intersect(o, d, tmin, tmax), args.reps)
-            got, tb = timed(lambda: bvh.intersect(o, d, tmin, tmax), args.reps)
-            row["binary mismatches"] = compare_hits(got, want)["mismatches"]
-        row["embree"] = n / te / 1e6
-        row["binary"] = n / tb / 1e6
+        query = "occluded" if any_hit else "intersect"
+
+        def tree_fn(t, kernel):
+            def fn():
+                r = getattr(t, query)(o, d, tmin, tmax)
+                return Timed(r, t.last_kernel_seconds) if kernel else r
+            return fn
+        fns = [lambda: getattr(ref, query)(o, d, tmin, tmax), tree_fn(bvh, False)]
+        fns += [tree_fn(wb, True) for wb, _ in wides.values()]
+        outs, secs, kern = timed_together(fns, args.reps)
+        want = outs[0]
+
+        def mismatches(got):
+            return int((got != want).sum()) if any_hit else compare_hits(got, want)["mismatches"]
+        row["binary mismatches"] = mismatches(outs[1])
+        row["embree"] = n / secs[0] / 1e6
+        row["binary"] = n / secs[1] / 1e6
         mism = 0
-        for label, (wb, _) in wides.items():
-            if any_hit:
-                got, tw = timed(lambda: wb.occluded(o, d, tmin, tmax), args.reps)
-                mism += int((got != want).sum())
-            else:
-                got, tw = timed(lambda: wb.intersect(o, d, tmin, tmax), args.reps)
-                mism += compare_hits(got, want)["mismatches"]
-            row[label] = n / tw / 1e6
-            row[label + " kernel"] = n / wb.last_kernel_seconds / 1e6
+        for j, label in enumerate(wides):
+            mism += mismatches(outs[2 + j])
+            row[label] = n / secs[2 + j] / 1e6
+            row[label + " kernel"] = n / kern[2 + j] / 1e6
         row["mismatches"] = mism
         rows.append(row)
         print(f"{name:24s} {kind:7s} embree {row['embree']:6.2f}  binary {row['binary']:6.2f}  " +
@@ -121,7 +138,7 @@ def markdown(rows, trees, args):
     dev = bvhcl.get_device()
     out = ["# Wide BVH traversal (bench/bench_wide.py)", "",
            f"Device: {dev.name}. Binary trees: `{args.method}`. Rays/s end to end "
-           f"(public API), medians of {args.reps} after a warm-up; camera {args.camera}², "
+           f"(public API), medians of {args.reps} after a warm-up, interleaved between Embree and every layout; camera {args.camera}², "
            f"random {args.random}, shadow = any-hit rays from the camera hits. Embreex is "
            "measured in the same run (one thread). Mismatches: rays where a wide tree "
            "(all four variants summed) or the binary tree disagrees with Embree beyond a "
