@@ -113,6 +113,7 @@ class DynamicBVH:
         self._refit_seconds = None         # a steady refit (not a new tree's first)
         self._first_refit_seconds = None
         self._growth = None                # learned degradation growth per frame
+        self._forced = False               # this frame's rebuild is max_degradation's
         self._build(as_mesh(mesh))
         if self.trace_cost is None and policy == "auto" and self.rays_per_frame:
             self._probe()
@@ -170,15 +171,19 @@ class DynamicBVH:
             mesh = self.bvh.mesh
             v32 = check_vertices(mesh, vertices)
             refitted = None
-            if self.policy == "auto" and self._since_build:
+            forced, self._forced = self._forced, False
+            if self.policy == "auto" and self._since_build and not forced:
                 # refit first: its SAH against the fresh build's measures the degradation,
                 # and the better of the two trees goes on (KEEP_MARGIN)
                 self.bvh.refit(v32, changed=changed)
                 refitted = (_sah(self.bvh), self._since_build + 1)
             if not self._build(_with_vertices(mesh, v32),
                                rival_sah=refitted[0] if refitted else None):
+                # the refitted tree stays, as good as fresh now (excess 0) but not new:
+                # its next refit is a steady one, not a new tree's set-up
                 action = "kept"
                 self.kept += 1
+                self._since_build = 1
             self.rebuilds += 1
             if refitted is not None and self._sah0 > 0:
                 # unclipped: fresh builds' SAH scatters by a percent or two either way,
@@ -219,6 +224,7 @@ class DynamicBVH:
             return self.policy
         if self.max_degradation is not None and self._sah0 > 0 and \
                 _sah(self.bvh) / self._sah0 > self.max_degradation:
+            self._forced = True              # the cap: the new tree is taken, not compared
             return "rebuild"
         net = self._rebuild_extra()
         if self._excess >= net:                                    # rent-or-buy: buy
@@ -254,7 +260,9 @@ class DynamicBVH:
 
     def stats(self) -> dict:
         """Counters and costs; sah, sah_at_build and degradation are summed on the device
-        (_sah), within ~1e-6 of bvh.stats()["sah"], bvh.sah_at_build, bvh.degradation."""
+        (_sah), within ~1e-6 of bvh.stats()["sah"], bvh.sah_at_build, bvh.degradation,
+        except after a rebuild that kept the refitted tree ("kept"): then sah_at_build is
+        that rebuild's SAH, which the policy measures degradation against."""
         sah, s0 = _sah(self.bvh), self._sah0
         return {"method": self.method, "policy": self.policy, "frames": self.frames,
                 "refits": self.refits, "rebuilds": self.rebuilds, "kept": self.kept,

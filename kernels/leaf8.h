@@ -74,7 +74,8 @@ ALWAYS_INLINE bool leaf_hit(global const float8 *tri8, uint first, uint count, c
 #endif
         int8 ok = in & ~(((U < zero) | (V < zero) | (W < zero)) & ((U > zero) | (V > zero) | (W > zero)));
         float8 det = U + V + W;
-        ok &= det != zero;
+        /* |det| >= FLT_MIN, as tri_hit: a subnormal det would give inf (a "hit" at inf) */
+        ok &= (det >= (float8)(FLT_MIN)) | (det <= (float8)(-FLT_MIN));
         float8 T = U * (vsz * Az) + V * (vsz * Bz) + W * (vsz * Cz);
         int8 flip = det < zero;
         det = flip ? -det : det;

@@ -311,7 +311,7 @@ def test_dynamic_auto_refits_small_and_rebuilds_large():
     assert dyn.rebuilds >= 1
 
 
-def test_dynamic_keeps_a_refitted_tree_that_a_rebuild_does_not_beat():
+def test_dynamic_keeps_a_refitted_tree_that_a_rebuild_does_not_beat(monkeypatch):
     """When auto rebuilds, the refitted tree stays unless the new one's SAH is lower by
     more than KEEP_MARGIN: the rule itself, and on a cloth whose first (flat) tree refits
     better than trees built on its waves, where kept trees must still be right."""
@@ -323,19 +323,31 @@ def test_dynamic_keeps_a_refitted_tree_that_a_rebuild_does_not_beat():
     assert not dyn._build(cloth.mesh, rival_sah=s * (1 - dynamic.KEEP_MARGIN / 2))
     assert dyn._build(cloth.mesh, rival_sah=s * (1 + 2 * dynamic.KEEP_MARGIN))
     assert dyn.bvh is not first
-    # rebuild whenever the SAH rises at all: every rebuild frame compares the two trees
-    dyn = bvhcl.DynamicBVH(cloth.mesh, method="lbvh", rays_per_frame=0, max_degradation=1.0)
+    # rebuilds every few frames (a huge trace cost, exploration every 2 frames): each
+    # compares the two trees
+    monkeypatch.setattr(dynamic, "EXPLORE_EVERY", 2)
+    dyn = bvhcl.DynamicBVH(cloth.mesh, method="lbvh", rays_per_frame=10**6, trace_cost=1.0)
     for k in range(1, 12):
         v = cloth.frame(k)
-        before = dyn.bvh
+        before, first_refit = dyn.bvh, dyn._first_refit_seconds
+        was_kept = bool(dyn.history) and dyn.history[-1]["action"] == "kept"
         dyn.update(v).validate()
         act = dyn.history[-1]["action"]
         assert (dyn.bvh is before) == (act in ("refit", "kept")), (k, act)
+        if act == "kept":               # not a new tree: its next refit is a steady one
+            assert dyn._since_build == 1
+        if was_kept and act == "refit":
+            assert dyn._first_refit_seconds == first_refit
         mesh = bvhcl.Mesh(v, cloth.mesh.faces)
         o, d = rays.random_rays(mesh, 500, seed=k)
         assert compare_hits(dyn.intersect(o, d), EmbreeReference(mesh).intersect(o, d))["mismatches"] == 0
     st = dyn.stats()
     assert st["kept"] >= 1 and st["rebuilds"] >= st["kept"], st
+    # the max_degradation cap takes the new tree, never compares
+    dyn = bvhcl.DynamicBVH(cloth.mesh, method="lbvh", rays_per_frame=0, max_degradation=1.0)
+    for k in range(1, 6):
+        dyn.update(cloth.frame(k))
+    assert dyn.stats()["kept"] == 0 and dyn.rebuilds >= 1
 
 
 @pytest.mark.parametrize("width", [4, 8])

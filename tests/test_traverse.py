@@ -131,3 +131,24 @@ def test_hit_at_the_origin_is_plus_zero():
     for tree in (bvh, bvh.collapse(4), bvh.collapse(8)):
         h = tree.intersect(o, d)
         assert (h.prim == 0).all() and (h.t == 0).all() and not np.signbit(h.t).any()
+
+
+@pytest.mark.parametrize("size", [1e-19, 1e-20, 1e-21])
+def test_subnormal_determinant_is_a_miss_in_every_layout(size):
+    """Triangles so small that the watertight test's determinant nears or falls below
+    FLT_MIN: where 1/det would overflow both traversals' leaf tests reject the triangle
+    (tri_hit's |det| >= FLT_MIN; the 8-wide test once checked det != 0 only and reported
+    a hit at t = inf), and they agree with Embree at every size."""
+    s = np.float32(size)
+    v = np.array([[-s, -s, 1], [s, -s, 1], [0, s, 1]], np.float32)
+    mesh = bvhcl.Mesh(v, np.array([[0, 1, 2]]))
+    bvh = bvhcl.build(mesh, method="binned_sah")
+    o, d = np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32)
+    want = EmbreeReference(mesh).intersect(o, d)
+    for tree in (bvh, bvh.collapse(4), bvh.collapse(8)):
+        for tmax in (np.inf, 10.0):
+            h = tree.intersect(o, d, tmax=tmax)
+            assert h.prim[0] == want.prim[0], (type(tree).__name__, tmax, h.t[0], h.prim[0])
+            assert (h.prim[0] >= 0) == (h.t[0] < tmax) == bool(tree.occluded(o, d, tmax=tmax)[0])
+            if h.prim[0] >= 0:
+                assert h.t[0] == pytest.approx(1.0)
