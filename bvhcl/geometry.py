@@ -10,6 +10,15 @@ from .mesh import Mesh
 
 BOX_DTYPE = np.dtype([("lo", "<f4", 4), ("hi", "<f4", 4)])
 REDUCE_CHUNK = 1024
+STREAM_LOCAL = 1024  # work-group size of the streaming kernels: one fence per group (bvh.h)
+
+
+def stream_local(dev: Device) -> int:
+    """The streaming kernels' work-group size: each group ends in one fence (bvh.h
+    STREAM_FENCE), which waits for its streamed lines to reach memory (at 64 work-items
+    a group those fences doubled the kernels' time on icosphere(8)). Streaming stores
+    and fences are x86 only, so other devices keep the usual 64."""
+    return min(STREAM_LOCAL, dev.max_local) if dev.is_cpu else 64
 
 
 @dataclass
@@ -33,7 +42,8 @@ def upload(dev: Device, mesh: Mesh, timer: Timer) -> Geometry:
     boxes = dev.empty(32 * n)
     centroids = dev.empty(16 * n)
     ks = dev.kernels("geometry.cl")
-    dev.run(ks["prim_bounds"], n, vbuf, fbuf, n, boxes, centroids, timer=timer, stage="bounds")
+    dev.run(ks["prim_bounds"], n, vbuf, fbuf, n, boxes, centroids, local=stream_local(dev),
+            timer=timer, stage="bounds")
     return Geometry(dev, n, vbuf, fbuf, boxes, centroids)
 
 
@@ -54,7 +64,7 @@ def gather_boxes(dev: Device, geom: Geometry, prim_order, timer: Timer, stage: s
     """Box[n] in prim_order order (RawTree.boxes_in_order)."""
     out = dev.empty(32 * geom.n)
     dev.run(dev.kernels("geometry.cl")["gather_boxes"], geom.n, geom.boxes, prim_order, geom.n,
-            out, timer=timer, stage=stage)
+            out, local=stream_local(dev), timer=timer, stage=stage)
     return out
 
 
@@ -80,7 +90,7 @@ def gather_triangles(dev: Device, geom: Geometry, prim_order, timer: Timer):
     tri8 = dev.empty(tri8_bytes(geom.n))
     ks = dev.kernels("geometry.cl")
     dev.run(ks["gather_triangles"], (geom.n + 7) // 8, geom.vertices, geom.faces, prim_order,
-            geom.n, tri8, timer=timer, stage="finalize")
+            geom.n, tri8, local=stream_local(dev), timer=timer, stage="finalize")
     return tri8
 
 

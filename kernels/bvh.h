@@ -33,20 +33,30 @@ inline float4 vmax4(float4 a, float4 b) { return a > b ? a : b; }
 #endif
 
 /* Stores to write-once streams that no kernel reads back soon (the leaf-ordered
- * triangles, per-primitive bounds, Morton codes): clang's non-temporal store, on x86 a
- * streaming store that skips reading each cache line in before overwriting it (a
- * 63 MB triangle stream: 3.2-5.1 ms plain, 1.5-1.7 ms streamed, PoCL here). Streaming
- * stores are weakly ordered, but the locked instructions with which PoCL's threads
- * finish a command flush them (Intel SDM 11.3.1), so a later command or the host sees
- * them; no work-item of the same kernel may read what it streamed. Other compilers get a
- * plain store. */
+ * triangles, per-primitive bounds): clang's non-temporal store, on x86 a streaming store
+ * that skips reading each cache line in before overwriting it (a 63 MB triangle
+ * stream: 3.2-5.1 ms plain, 1.5-1.7 ms streamed, PoCL here). No work-item of the same
+ * kernel may read what it streamed. Streaming stores are weakly ordered: a kernel that
+ * streams ends every work-item with STREAM_FENCE(), an mfence by each work-group's last
+ * work-item (PoCL runs a group's work-items in order on one thread), so the group's
+ * stores are visible before the command completes, whatever PoCL's own
+ * synchronisation does (~1 fence per 64 work-items). Other compilers get plain stores. */
 #if defined(__has_builtin)
-#if __has_builtin(__builtin_nontemporal_store)
+#if __has_builtin(__builtin_nontemporal_store) && defined(__x86_64__)
 #define STREAM_STORE(v, p) __builtin_nontemporal_store((v), (p))
+#if __OPENCL_C_VERSION__ >= 200
+#define STREAM_FENCE() do { if (get_local_id(0) == get_local_size(0) - 1) \
+    atomic_work_item_fence(CLK_GLOBAL_MEM_FENCE, memory_order_seq_cst, memory_scope_device); \
+    } while (0)
+#else
+#define STREAM_FENCE() do { if (get_local_id(0) == get_local_size(0) - 1) \
+    mem_fence(CLK_GLOBAL_MEM_FENCE); } while (0)
+#endif
 #endif
 #endif
 #ifndef STREAM_STORE
 #define STREAM_STORE(v, p) (*(p) = (v))
+#define STREAM_FENCE() do { } while (0)
 #endif
 
 /* The device triangle layout, read by both traversals and written by finalize

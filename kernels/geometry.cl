@@ -5,15 +5,18 @@ kernel void prim_bounds(global const float *vertices, global const uint *faces, 
                         global Box *boxes, global float4 *centroids)
 {
     uint i = get_global_id(0);
-    if (i >= n) return;
-    uint3 f = load_face(faces, i);
-    float4 a = load_point(vertices, f.x), b = load_point(vertices, f.y), c = load_point(vertices, f.z);
-    Box box;
-    box.lo = vmin4(vmin4(a, b), c);
-    box.hi = vmax4(vmax4(a, b), c);
-    STREAM_STORE(box.lo, &boxes[i].lo);
-    STREAM_STORE(box.hi, &boxes[i].hi);
-    STREAM_STORE(0.5f * (box.lo + box.hi), centroids + i);
+    if (i < n) {
+        uint3 f = load_face(faces, i);
+        float4 a = load_point(vertices, f.x), b = load_point(vertices, f.y);
+        float4 c = load_point(vertices, f.z);
+        Box box;
+        box.lo = vmin4(vmin4(a, b), c);
+        box.hi = vmax4(vmax4(a, b), c);
+        STREAM_STORE(box.lo, &boxes[i].lo);
+        STREAM_STORE(box.hi, &boxes[i].hi);
+        STREAM_STORE(0.5f * (box.lo + box.hi), centroids + i);
+    }
+    STREAM_FENCE();
 }
 
 /* One work-item per chunk of boxes; run again on the partials to reach one box. */
@@ -47,10 +50,12 @@ kernel void gather_boxes(global const Box *boxes, global const uint *prim_order,
                          global Box *out)
 {
     uint k = get_global_id(0);
-    if (k >= n) return;
-    Box b = boxes[prim_order[k]];
-    STREAM_STORE(b.lo, &out[k].lo);
-    STREAM_STORE(b.hi, &out[k].hi);
+    if (k < n) {
+        Box b = boxes[prim_order[k]];
+        STREAM_STORE(b.lo, &out[k].lo);
+        STREAM_STORE(b.hi, &out[k].hi);
+    }
+    STREAM_FENCE();
 }
 
 /* Block b of tri8 (bvh.h's layout, which traversal reads): the faces prim_order[8b ..
@@ -61,7 +66,10 @@ kernel void gather_triangles(global const float *vertices, global const uint *fa
                              global const uint *prim_order, uint n, global float8 *tri8)
 {
     uint b = get_global_id(0);
-    if (b >= (n + 7) / 8) return;
+    if (b >= (n + 7) / 8) {
+        STREAM_FENCE();
+        return;
+    }
     float4 A[8], B[8], C[8];
     for (uint j = 0; j < 8; ++j) {
         uint k = 8 * b + j;
@@ -81,6 +89,7 @@ kernel void gather_triangles(global const float *vertices, global const uint *fa
     STREAM_STORE(TRI8_ROW(C, x), q + 6); STREAM_STORE(TRI8_ROW(C, y), q + 7);
     STREAM_STORE(TRI8_ROW(C, z), q + 8);
 #undef TRI8_ROW
+    STREAM_FENCE();
 }
 
 /* ---- Morton codes ---------------------------------------------------------------
