@@ -125,7 +125,7 @@ inline void store_result(global float *out, global uint *out_steps, uint i, uint
     bv = 0.0f;
 #endif
     out[i] = best_k >= 0 ? best + 0.0f : INFINITY;
-    out[n_rays + i] = as_float(overflow ? -2 : prim);
+    out[(size_t)n_rays + i] = as_float(overflow ? -2 : prim);
     out[2 * (size_t)n_rays + i] = bu;
     out[3 * (size_t)n_rays + i] = bv;
 #ifdef COUNT_STEPS
