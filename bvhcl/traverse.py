@@ -29,11 +29,13 @@ def stack_size(depth: int) -> int:
     raise ValueError(f"tree depth {depth} exceeds the largest traversal stack {STACK_SIZES[-1]}")
 
 
-def check_rays(origins, directions, tmin, tmax):
+def check_rays(origins, directions, tmin, tmax, finite=True):
     """float32 (n, 3) arrays and per-ray or scalar limits; ValueError naming what's wrong.
     A zero-length direction (all components zero, or subnormal, which the device flushes
     to zero) is not an error: that ray misses. tmin may be negative (hits behind the
-    origin); tmin >= tmax makes the ray miss."""
+    origin); tmin >= tmax makes the ray miss. finite=False leaves the NaN / Inf check of
+    origins and directions to the caller: the trace kernels flag such rays themselves
+    (raise_bad_rays), which saves a host pass over the rays (~0.4 ms per 262k)."""
     o = _as_array("origins", origins)
     d = _as_array("directions", directions)
     for name, a in (("origins", o), ("directions", d)):
@@ -53,14 +55,8 @@ def check_rays(origins, directions, tmin, tmax):
     with np.errstate(over="ignore"):          # float64 beyond float32: caught just below
         o = np.ascontiguousarray(o, dtype=np.float32)
         d = np.ascontiguousarray(d, dtype=np.float32)
-    for name, a in (("origins", o), ("directions", d)):
-        if np.isfinite(a).all():              # fast path: one flat pass (20x faster)
-            continue
-        bad = ~np.isfinite(a).all(axis=1)
-        if bad.any():
-            idx = np.flatnonzero(bad)
-            raise ValueError(f"{name}: {len(idx)} rays have NaN or Inf (or overflow float32); "
-                             f"first is ray {idx[0]} {a[idx[0]].tolist()}")
+    if finite:
+        raise_bad_rays(o, d)
     lims = []
     for name, lim in (("tmin", tmin), ("tmax", tmax)):
         a = _as_array(name, lim)
@@ -79,6 +75,16 @@ def check_rays(origins, directions, tmin, tmax):
                              f"{int(np.flatnonzero(np.isnan(a))[0])}")
         lims.append((np.ascontiguousarray(a, dtype=np.float32), 0.0))
     return o, d, lims[0], lims[1]
+
+
+def raise_bad_rays(o, d):
+    """ValueError naming the first ray of o or d (float32 (n, 3)) with NaN or Inf, if any."""
+    for name, a in (("origins", o), ("directions", d)):
+        if np.isfinite(a).all():              # fast path: one flat pass (20x faster)
+            continue
+        idx = np.flatnonzero(~np.isfinite(a).all(axis=1))
+        raise ValueError(f"{name}: {len(idx)} rays have NaN or Inf (or overflow float32); "
+                         f"first is ray {idx[0]} {a[idx[0]].tolist()}")
 
 
 def _as_array(name, x) -> np.ndarray:
@@ -110,17 +116,19 @@ def miss_results(n: int, any_hit: bool, count_steps: bool):
 
 def trace(dev: Device, nodes_buf, n_nodes: int, tris_buf, prims_buf, depth: int, origins,
           directions, tmin, tmax, any_hit=False, want_uv=True, count_steps=False):
-    o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax)
+    o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax,
+                                                          finite=False)
     n = len(o)
     defines = query_defines(any_hit, want_uv, count_steps, STACK_SIZE=stack_size(depth))
     if n == 0 or n_nodes == 0:
+        raise_bad_rays(o, d)
         return miss_results(n, any_hit, count_steps)
     k = dev.kernels("traverse.cl", **defines)["trace"]
     ob, db, tmin_b, tmax_b = ray_buffers(dev, o, d, tmin_a, tmax_a)
     out = result_buffers(dev, n, count_steps)
     dev.run(k, n, nodes_buf, n_nodes, tris_buf, prims_buf, ob, db, n, tmin_b, tmax_b,
             float(tmin_s), float(tmax_s), *out[1], local=LOCAL_SIZE)
-    return read_results(dev, out, n, "traversal")
+    return read_results(dev, out, n, "traversal", o, d)
 
 
 def ray_buffers(dev: Device, o, d, tmin_a, tmax_a):
@@ -139,10 +147,11 @@ def result_buffers(dev: Device, n: int, count_steps: bool):
     return (planes, steps), (dev.write_view(planes), dev.write_view(steps) if count_steps else None)
 
 
-def read_results(dev: Device, out, n: int, what: str):
+def read_results(dev: Device, out, n: int, what: str, o, d):
     """(t, prim, u, v, steps) of n rays from result_buffers' (arrays, buffers), with one
-    wait (every host sync costs ~60-90 us on PoCL). RuntimeError if a ray overflowed its
-    stack."""
+    wait (every host sync costs ~60-90 us on PoCL). ValueError if the kernel flagged a
+    ray with NaN or Inf (prim -3; o, d: the rays, to name it), RuntimeError if a ray
+    overflowed its stack (prim -2)."""
     (planes, steps), (out_b, s_b) = out
     pending = dev.fetch(out_b, planes, wait=steps is None)
     if steps is not None:
@@ -150,6 +159,8 @@ def read_results(dev: Device, out, n: int, what: str):
         if pending is not None:
             pending.wait()
     out_t, out_prim, out_u, out_v = planes[0], planes[1].view(np.int32), planes[2], planes[3]
-    if (out_prim == -2).any():
+    if (out_prim < -1).any():
+        if (out_prim == -3).any():
+            raise_bad_rays(o, d)
         raise RuntimeError(f"{what} stack overflow: the tree is deeper than its recorded depth")
     return out_t, out_prim, out_u, out_v, steps

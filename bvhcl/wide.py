@@ -25,7 +25,7 @@ from .geometry import tri8_bytes, tri_blocks
 from .mesh import Mesh
 from .synced import DeviceSyncedNodes
 from .prims import exclusive_scan
-from .traverse import (Hits, check_rays, miss_results, query_defines, ray_buffers,
+from .traverse import (Hits, check_rays, miss_results, query_defines, raise_bad_rays, ray_buffers,
                        read_results, result_buffers)
 
 WIDTHS = (4, 8)
@@ -374,18 +374,20 @@ def trace_wide(dev, bufs, n_nodes: int, width: int, depth: int, origins, directi
                tmax, any_hit=False, want_uv=True, count_steps=False, local=LOCAL_SIZE,
                kernel_seconds=None):
     nodes_buf, tri8_buf, prims_buf = bufs
-    o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax)
+    o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax,
+                                                          finite=False)
     n = len(o)
     defines = query_defines(any_hit, want_uv, count_steps, WIDTH=width,
                             STACK_SIZE=stack_size(width, depth))
     if n == 0 or n_nodes == 0:
+        raise_bad_rays(o, d)
         return miss_results(n, any_hit, count_steps)
     k = dev.kernels("traverse_wide.cl", **defines)["trace_wide"]
     ob, db, tmin_b, tmax_b = ray_buffers(dev, o, d, tmin_a, tmax_a)
     out = result_buffers(dev, n, count_steps)
     ev = dev.run(k, n, nodes_buf, n_nodes, tri8_buf, prims_buf, ob, db, n, tmin_b,
                  tmax_b, float(tmin_s), float(tmax_s), *out[1], local=local)
-    results = read_results(dev, out, n, "wide traversal")
+    results = read_results(dev, out, n, "wide traversal", o, d)
     if kernel_seconds is not None:
         kernel_seconds.append((ev.profile.end - ev.profile.start) * 1e-9)
     return results

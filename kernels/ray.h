@@ -42,6 +42,15 @@ inline Ray ray_setup(float3 o, float3 d)
     return r;
 }
 
+/* NaN or Inf in a ray's origin or direction (x - x is NaN for both; operators, as
+ * isfinite is an out-of-line call on PoCL 3.0; kernels build without fast-math). */
+inline bool ray_not_finite(float3 o, float3 d)
+{
+    float3 a = o - o, b = d - d;
+    return a.x != 0.0f || a.y != 0.0f || a.z != 0.0f || b.x != 0.0f || b.y != 0.0f ||
+           b.z != 0.0f;
+}
+
 /* Robust slab test. NaN only arises as 0 * inf for a zero direction component with the
  * origin on a slab plane, and is read as "inside" (near -inf, far +inf): conservative.
  * Written with operators, not fmax/fmin/select: PoCL 3.0 emits those builtins as
@@ -109,11 +118,12 @@ ALWAYS_INLINE bool tri_hit(global const float *tri8, uint k, const Ray *r, float
  * (t, prim as int bits, u, v), so the host reads all results with one command and hands
  * the planes out as they are (interleaved per ray, splitting them cost the host ~0.6 ms
  * per 262k rays). A miss is (inf, -1, 0, 0); any hit (ANY_HIT) stores 1 or 0 as prim; a
- * stack overflow stores prim = -2 rather than lose hits silently. + 0.0f: a hit exactly
+ * stack overflow stores prim = -2 rather than lose hits silently, a ray with NaN or Inf
+ * (ray_not_finite; not traced) prim = -3, for the host's error. + 0.0f: a hit exactly
  * at the origin reports t = +0, never -0. */
 inline void store_result(global float *out, global uint *out_steps, uint i, uint n_rays,
                          int best_k, float best, global const uint *prim_ids, bool overflow,
-                         float bu, float bv, uint steps_nodes, uint steps_tris)
+                         bool bad_ray, float bu, float bv, uint steps_nodes, uint steps_tris)
 {
 #ifdef ANY_HIT
     int prim = best_k >= 0 ? 1 : 0;
@@ -125,7 +135,7 @@ inline void store_result(global float *out, global uint *out_steps, uint i, uint
     bv = 0.0f;
 #endif
     out[i] = best_k >= 0 ? best + 0.0f : INFINITY;
-    out[(size_t)n_rays + i] = as_float(overflow ? -2 : prim);
+    out[(size_t)n_rays + i] = as_float(bad_ray ? -3 : (overflow ? -2 : prim));
     out[2 * (size_t)n_rays + i] = bu;
     out[3 * (size_t)n_rays + i] = bv;
 #ifdef COUNT_STEPS

@@ -73,7 +73,9 @@ kernel void trace(global const float4 *nodes4, uint n_nodes, global const float8
     float tn;
     bool overflow = false;
     bool zero_dir = d.x == 0.0f && d.y == 0.0f && d.z == 0.0f;
-    bool active = !zero_dir && n_nodes > 0 && box_hit(nodes4, 0, &ray, tmin, best, &tn);
+    bool bad_ray = ray_not_finite(o, d);
+    bool active = !zero_dir && !bad_ray && n_nodes > 0 &&
+                  box_hit(nodes4, 0, &ray, tmin, best, &tn);
     uint node = 0;
     /* (first, count) of the node entered: read with its parent's children, or loaded */
     uint2 fc = active ? (uint2)(as_uint(nodes4[0].w), as_uint(nodes4[1].w)) : (uint2)(0u);
@@ -111,6 +113,6 @@ kernel void trace(global const float4 *nodes4, uint n_nodes, global const float8
         }
         if (active) fc = (uint2)(as_uint(nodes4[2 * node].w), as_uint(nodes4[2 * node + 1].w));
     }
-    store_result(out, out_steps, i, n_rays, best_k, best, prim_ids, overflow, bu, bv, steps_nodes,
-                 steps_tris);
+    store_result(out, out_steps, i, n_rays, best_k, best, prim_ids, overflow, bad_ray, bu, bv,
+                 steps_nodes, steps_tris);
 }

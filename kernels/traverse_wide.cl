@@ -103,7 +103,8 @@ kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const f
     floatW ix = (floatW)(ray.inv.x), iy = (floatW)(ray.inv.y), iz = (floatW)(ray.inv.z);
     floatW vtmin = (floatW)(tmin);
     bool zero_dir = d.x == 0.0f && d.y == 0.0f && d.z == 0.0f;
-    bool active = !zero_dir && n_nodes > 0;
+    bool bad_ray = ray_not_finite(o, d);
+    bool active = !zero_dir && !bad_ray && n_nodes > 0;
     uint node = 0;
     while (active) {
         steps_nodes++;
@@ -194,6 +195,6 @@ kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const f
             if (stack_t[sp] <= best) { node = stack_node[sp]; active = true; break; }
         }
     }
-    store_result(out, out_steps, i, n_rays, best_k, best, prim_ids, overflow, bu, bv, steps_nodes,
-                 steps_tris);
+    store_result(out, out_steps, i, n_rays, best_k, best, prim_ids, overflow, bad_ray, bu, bv,
+                 steps_nodes, steps_tris);
 }

@@ -93,6 +93,29 @@ def test_axis_parallel_rays_on_box():
     assert bvh.occluded(o, d).all()
 
 
+@pytest.mark.parametrize("layout", ["binary", "wide4", "wide8", "empty"])
+@pytest.mark.parametrize("bad", ["origin_nan", "direction_inf", "float64_overflow"])
+def test_rays_with_nan_or_inf_are_refused_by_every_layout(layout, bad):
+    """The trace kernels flag non-finite rays themselves (no host pass over the rays);
+    the error names the array, the count and the first bad ray, as the host check did,
+    for closest and any hit, and for trees with no nodes too (no kernel runs there)."""
+    mesh = scenes.icosphere(2) if layout != "empty" else bvhcl.Mesh(
+        np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64))
+    bvh = bvhcl.build(mesh, method="binned_sah")
+    tree = bvh.collapse(int(layout[-1])) if layout.startswith("wide") else bvh
+    o = np.zeros((300, 3), np.float64) - 3.0
+    d = np.ones((300, 3), np.float64)
+    name = "origins" if bad == "origin_nan" else "directions"
+    arr = o if name == "origins" else d
+    arr[[57, 200]] = {"origin_nan": np.nan, "direction_inf": np.inf,
+                      "float64_overflow": 1e39}[bad]
+    for query in (tree.intersect, tree.occluded):
+        with pytest.raises(ValueError, match=rf"{name}: 2 rays have NaN or Inf .*first is ray 57"):
+            query(o, d)
+    good = tree.intersect(np.zeros((5, 3)) - 3.0, np.ones((5, 3)))   # and it still works
+    assert (good.prim >= 0).all() == (layout != "empty")
+
+
 def test_zero_direction_misses_and_bad_rays():
     bvh = bvhcl.build(scenes.icosphere(1), method=METHODS[0])
     h = bvh.intersect(np.zeros((2, 3)), np.zeros((2, 3)))
