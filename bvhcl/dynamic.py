@@ -50,7 +50,7 @@ EXPLORE_EVERY = 20        # rebuild (and re-measure the growth) at least every 2
 # this: fresh builds' SAH scatters by a percent or two from frame to frame, and a tree
 # that has refitted well keeps doing so (an LBVH built on a flat cloth stays within
 # 0.4% of a fresh build under 60 frames of waves; trees built on wavy frames lose
-# ~0.5% a frame: bench_refit's cloth traced 9-12% slower under `auto` than under
+# ~0.5% a frame: bench_refit's cloth took 9-12% longer under `auto` than under
 # always-refit when every rebuild's tree was taken).
 KEEP_MARGIN = 0.02
 

@@ -1,5 +1,5 @@
 /* The leaf test shared by both traversals: a leaf's triangles 8 at a time from tri8
- * (ray.h's layout), and the lane-mask helpers it and the wide traversal use. Include
+ * (bvh.h's layout, tri8_at), and the lane-mask helpers it and the wide traversal use. Include
  * after ray.h. */
 #ifndef BVHCL_LEAF8_H
 #define BVHCL_LEAF8_H
@@ -54,7 +54,7 @@ ALWAYS_INLINE bool leaf_hit(global const float8 *tri8, uint first, uint count, c
     bool any = false;
     uint end = first + count;
     for (uint b = first >> 3; 8 * b < end; ++b) {
-        global const float8 *q = tri8 + (size_t)b * 9;
+        global const float8 *q = tri8 + (size_t)b * TRI8_ROWS;
         int8 idx = (int8)(8 * b) + lanes;
         int8 in = (idx >= (int8)((int)first)) & (idx < (int8)((int)end));
         float8 Az = q[r->kz] - voz, Bz = q[3 + r->kz] - voz, Cz = q[6 + r->kz] - voz;
