@@ -55,12 +55,20 @@ class Mesh:
         return self.vertices[self.faces]
 
     def degenerate_mask(self) -> np.ndarray:
-        """Faces that can never be hit: repeated indices or zero area in float32."""
+        """Faces that can never be hit: repeated indices or zero area in float32. The
+        edges' cross product is taken in float64 from each corner in turn, and a face is
+        degenerate only when all three vanish: edges from one corner can round away a
+        coordinate far smaller than the others' ((0,1,1), (0,0,0), (0,0,1.4e-24) has
+        area 6.8e-25, and the watertight test hits it at (0,0,0), but from (0,1,1) both
+        edges round to (0,-1,-1))."""
         tri = self.triangles().astype(np.float64)
-        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        area = np.zeros(len(tri), bool)
+        for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+            cross = np.cross(tri[:, b] - tri[:, a], tri[:, c] - tri[:, a])
+            area |= np.any(cross != 0, axis=1)
         f = self.faces
         repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
-        return repeated | ~np.any(cross != 0, axis=1)
+        return repeated | ~area
 
     def __repr__(self):
         return f"<bvhcl.Mesh {len(self.vertices)} vertices, {len(self.faces)} faces>"

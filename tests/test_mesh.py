@@ -88,3 +88,10 @@ def test_degenerate_mask():
     v = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0]], np.float32)
     m = bvhcl.Mesh(v, [[0, 1, 2], [0, 0, 3], [0, 1, 3]])
     assert m.degenerate_mask().tolist() == [True, True, False]
+    # thin, not degenerate: from the first corner both edges round to (0, -1, -1) in
+    # float64, from the second they are exact (hypothesis found a hit on it, rightly)
+    v = np.array([[0, 1, 1], [0, 0, 0], [0, 0, 1.3600921458086219e-24]], np.float32)
+    m = bvhcl.Mesh(v, [[0, 1, 2]])
+    assert m.degenerate_mask().tolist() == [False]
+    h = bvhcl.build(m).intersect(np.zeros((1, 3)), [[1, 0, 0]])
+    assert h.prim[0] == 0 and h.t[0] == 0.0
