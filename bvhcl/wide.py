@@ -71,7 +71,8 @@ def collapse(bvh, width: int = 8, method: str = "sah", device=None) -> "WideBVH"
     st = "collapse"
     root = bvh._root_node()              # not all the nodes: a refit may have them on the device
     root_area = float(box_areas(root["lo"], root["hi"])[0])
-    inv_root = 1.0 / root_area if root_area > 0 else 1.0
+    # float32 on the device: a root of ~1e-20 units would make it inf (0 * inf = NaN costs)
+    inv_root = min(1.0 / root_area, float(np.finfo(np.float32).max)) if root_area > 0 else 1.0
     parent = dev.empty(4 * n)
     dev.run(ks["bin_parents"], n, nb, n, parent, timer=timer, stage=st)
     visits = dev.zeros(4 * n)
