@@ -7,6 +7,7 @@ from .device import Device, Timer
 
 SCAN_WG = 128
 SCAN_BLOCK = SCAN_WG * 8
+SCAN_CHUNK = 4096         # values per work-item of the CPU scan
 SORT_BLOCK_MIN = 4096     # keys per radix block at least (one sequential work-item each)
 SORT_BLOCKS_MAX = 256
 
@@ -21,13 +22,32 @@ def exclusive_scan(dev: Device, buf, n: int, out=None, timer: Timer | None = Non
     if total is None:
         total = dev.zeros(4)
     if n > 0:
-        _scan(dev, ks, buf, n, out, total, timer, stage)
+        (_scan_chunks if dev.is_cpu else _scan)(dev, ks, buf, n, out, total, timer, stage)
     if read_total:
         return int(dev.read_scalar(total))
     return total
 
 
+def _scan_chunks(dev, ks, buf, n, out, total, timer, stage):
+    """CPU devices: chunk sums, their scan (the same way, recursively), chunk scans.
+    The work-group scan (_scan) costs a loop over the work-group per barrier round on
+    a CPU: sweep SAH spent ~120 ms of its 1.3 s on icosphere(8) in it."""
+    nchunks = (n + SCAN_CHUNK - 1) // SCAN_CHUNK
+    if nchunks == 1:
+        dev.run(ks["scan_chunks"], 1, buf, n, SCAN_CHUNK, None, 0, out, total,
+                local=1, timer=timer, stage=stage)
+        return
+    sums = dev.empty(4 * nchunks)
+    dev.run(ks["scan_chunk_sums"], nchunks, buf, n, SCAN_CHUNK, sums, local=1,
+            timer=timer, stage=stage)
+    _scan_chunks(dev, ks, sums, nchunks, sums, total, timer, stage)
+    dev.run(ks["scan_chunks"], nchunks, buf, n, SCAN_CHUNK, sums, 1, out, total,
+            local=1, timer=timer, stage=stage)
+
+
 def _scan(dev, ks, buf, n, out, total, timer, stage):
+    """Other devices: work-group scans of SCAN_BLOCK values, block sums scanned the same
+    way."""
     nblocks = (n + SCAN_BLOCK - 1) // SCAN_BLOCK
     if nblocks == 1:
         dev.run(ks["scan_exclusive"], SCAN_WG, buf, n, None, 0, out, total,

@@ -62,6 +62,37 @@ void scan_exclusive(global const uint *in, uint n, global const uint *block_offs
     if (g == get_num_groups(0) - 1 && lid == SCAN_WG - 1) total[0] = offset + part[lid];
 }
 
+/* The CPU form of the scan: one work-item per chunk of `chunk` values, a sequential
+ * loop each. The work-group scans above run each barrier round as a loop over the
+ * work-group on a CPU (PoCL), several passes over every value; these make two. */
+kernel void scan_chunk_sums(global const uint *in, uint n, uint chunk, global uint *sums)
+{
+    uint c = get_global_id(0);
+    uint b = c * chunk;
+    if (b >= n) return;
+    uint e = OP_MIN(n, b + chunk), s = 0;
+    for (uint i = b; i < e; ++i) s += in[i];
+    sums[c] = s;
+}
+
+/* Exclusive scan of each chunk, offset by offsets[chunk] when given; in place allowed.
+ * The last chunk writes the grand total. */
+kernel void scan_chunks(global const uint *in, uint n, uint chunk, global const uint *offsets,
+                        uint has_offsets, global uint *out, global uint *total)
+{
+    uint c = get_global_id(0);
+    uint b = c * chunk;
+    if (b >= n) return;
+    uint e = OP_MIN(n, b + chunk);
+    uint run = has_offsets ? offsets[c] : 0u;
+    for (uint i = b; i < e; ++i) {
+        uint v = in[i];
+        out[i] = run;
+        run += v;
+    }
+    if (e == n) total[0] = run;
+}
+
 /* Radix sort, one work-item per block of keys: on a CPU each block is a sequential,
  * cache-friendly loop, and stability is free. 8-bit digits (digit_mask drops the bits
  * above key_bits in the last pass); hist is digit-major ([256][nblocks]) so one

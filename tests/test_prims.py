@@ -13,8 +13,14 @@ def _scan(device, a):
     return device.read(out, np.uint32, len(a)), total
 
 
-@pytest.mark.parametrize("n", [0, 1, 2, 127, 1023, 1024, 1025, 4097, 300_000, 1_100_003])
-def test_exclusive_scan(device, n):
+@pytest.mark.parametrize("form", ["cpu", "workgroup"])
+@pytest.mark.parametrize("n", [0, 1, 2, 127, 1023, 1024, 1025, 4095, 4096, 4097, 300_000,
+                               1_100_003, 4096 * 4096 + 5])
+def test_exclusive_scan(device, n, form, monkeypatch):
+    """Both forms (prims._scan_chunks on CPUs, the work-group scan elsewhere), sizes
+    around their block and chunk sizes and one that recurses twice."""
+    if (form == "cpu") != device.is_cpu:
+        monkeypatch.setattr(device, "is_cpu", form == "cpu")
     a = np.random.default_rng(n).integers(0, 50, n).astype(np.uint32)
     got, total = _scan(device, a)
     want = np.concatenate([[0], np.cumsum(a, dtype=np.uint64)[:-1]]) if n else np.zeros(0)
