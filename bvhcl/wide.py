@@ -70,9 +70,14 @@ def collapse(bvh, width: int = 8, method: str = "sah", device=None) -> "WideBVH"
     timer = Timer()
     st = "collapse"
     root = bvh._root_node()              # not all the nodes: a refit may have them on the device
-    root_area = float(box_areas(root["lo"], root["hi"])[0])
-    # float32 on the device: a root of ~1e-20 units would make it inf (0 * inf = NaN costs)
-    inv_root = min(1.0 / root_area, float(np.finfo(np.float32).max)) if root_area > 0 else 1.0
+    # areas on the device in units of the root's largest extent, so that float32 neither
+    # overflows (1e20-unit scenes) nor underflows (1e-20) them; the root's in float64
+    f32max = float(np.finfo(np.float32).max)
+    extent = float(np.max(root["hi"][0].astype(np.float64) - root["lo"][0]))
+    scale = min(1.0 / extent, f32max) if extent > 0 else 1.0
+    root_area = float(box_areas(root["lo"].astype(np.float64) * scale,
+                                root["hi"].astype(np.float64) * scale)[0])
+    inv_root = min(1.0 / root_area, f32max) if root_area > 0 else 1.0
     parent = dev.empty(4 * n)
     dev.run(ks["bin_parents"], n, nb, n, parent, timer=timer, stage=st)
     visits = dev.zeros(4 * n)
@@ -82,7 +87,7 @@ def collapse(bvh, width: int = 8, method: str = "sah", device=None) -> "WideBVH"
     choice = dev.empty(n * W if dp else 16)
     kint = dev.empty(n if dp else 16)
     dev.run(ks["bin_bottom_up"], n, nb, n, parent, visits, prim_first, prim_count, cost_t,
-            choice, kint, float(inv_root), float(bvh.cost.traversal_cost),
+            choice, kint, float(scale), float(inv_root), float(bvh.cost.traversal_cost),
             float(bvh.cost.intersection_cost), bvh.policy.max_leaf_size, timer=timer, stage=st)
 
     # top-down, one level of wide nodes at a time; at most one wide node per binary
@@ -96,7 +101,7 @@ def collapse(bvh, width: int = 8, method: str = "sah", device=None) -> "WideBVH"
     dev.seed((fr[0],), (0,))
     base, nf, levels = 0, 1, 0
     while nf:
-        dev.run(ks["wide_select"], nf, fr[0], nf, nb, choice, kint, sel, n_inner,
+        dev.run(ks["wide_select"], nf, fr[0], nf, nb, choice, kint, float(scale), sel, n_inner,
                 timer=timer, stage=st)
         nxt = exclusive_scan(dev, n_inner, nf, out=slot, timer=timer, stage=st)
         dev.run(ks["wide_emit"], nf, fr[0], nf, base, base + nf, sel, slot, nb, prim_first,

@@ -20,11 +20,14 @@
 #endif
 #define LEAF_SEL 0x80000000u     /* wide_select: this child becomes a leaf */
 
-inline float node_area(global const Node *nodes, uint i)
+/* Surface area of node i with coordinates times `scale` (the host's 1 / the root's
+ * largest extent): float32 areas of scenes of 1e20 units would overflow, of 1e-20 units
+ * vanish into subnormals. */
+inline float node_area(global const Node *nodes, uint i, float scale)
 {
     global const Node *n = nodes + i;
-    float4 lo = (float4)(n->lo[0], n->lo[1], n->lo[2], 0.0f);
-    float4 hi = (float4)(n->hi[0], n->hi[1], n->hi[2], 0.0f);
+    float4 lo = (float4)(n->lo[0], n->lo[1], n->lo[2], 0.0f) * scale;
+    float4 hi = (float4)(n->hi[0], n->hi[1], n->hi[2], 0.0f) * scale;
     return box_area(lo, hi);
 }
 
@@ -45,9 +48,9 @@ kernel void bin_parents(global const Node *nodes, uint n, global uint *parent)
  * D(i, WIDTH), the split a wide node made for i uses. */
 inline void dp_node(global const Node *nodes, uint i, global const uint *prim_count,
                     global float *cost, global uchar *choice, global uchar *kint,
-                    float inv_root_area, float ct, float ci, uint max_leaf)
+                    float scale, float inv_root_area, float ct, float ci, uint max_leaf)
 {
-    float area = node_area(nodes, i) * inv_root_area;
+    float area = node_area(nodes, i, scale) * inv_root_area;
     uint cnt = handoff_load_uint(prim_count + i);
     global float *C = cost + (size_t)i * WIDTH;
     global uchar *ch = choice + (size_t)i * WIDTH;
@@ -94,15 +97,15 @@ inline void dp_node(global const Node *nodes, uint i, global const uint *prim_co
 kernel void bin_bottom_up(global const Node *nodes, uint n, global const uint *parent,
                           global uint *visits, global uint *prim_first,
                           global uint *prim_count, global float *cost, global uchar *choice,
-                          global uchar *kint, float inv_root_area, float ct, float ci,
-                          uint max_leaf)
+                          global uchar *kint, float scale, float inv_root_area, float ct,
+                          float ci, uint max_leaf)
 {
     uint i = get_global_id(0);
     if (i >= n || nodes[i].count == 0) return;
     handoff_store_uint(prim_first + i, nodes[i].first);
     handoff_store_uint(prim_count + i, nodes[i].count);
 #ifdef SAH_DP
-    dp_node(nodes, i, prim_count, cost, choice, kint, inv_root_area, ct, ci, max_leaf);
+    dp_node(nodes, i, prim_count, cost, choice, kint, scale, inv_root_area, ct, ci, max_leaf);
 #endif
     uint cur = i;
     for (;;) {
@@ -115,7 +118,7 @@ kernel void bin_bottom_up(global const Node *nodes, uint n, global const uint *p
         handoff_store_uint(prim_count + p, handoff_load_uint(prim_count + l) +
                                            handoff_load_uint(prim_count + l + 1));
 #ifdef SAH_DP
-        dp_node(nodes, p, prim_count, cost, choice, kint, inv_root_area, ct, ci, max_leaf);
+        dp_node(nodes, p, prim_count, cost, choice, kint, scale, inv_root_area, ct, ci, max_leaf);
 #endif
         cur = p;
     }
@@ -125,7 +128,7 @@ kernel void bin_bottom_up(global const Node *nodes, uint n, global const uint *p
  * LEAF_SEL when it becomes a leaf; sel[i*WIDTH + j], unused = INVALID_INDEX. n_inner[i]:
  * how many become wide nodes (the next level's slots, allocated by a scan). */
 kernel void wide_select(global const uint *frontier, uint nf, global const Node *nodes,
-                        global const uchar *choice, global const uchar *kint,
+                        global const uchar *choice, global const uchar *kint, float scale,
                         global uint *sel, global uint *n_inner)
 {
     uint i = get_global_id(0);
@@ -168,7 +171,7 @@ kernel void wide_select(global const uint *frontier, uint nf, global const Node 
             float best_a = -1.0f;
             for (uint j = 0; j < m; ++j) {
                 if (nodes[out[j]].count > 0) continue;
-                float a = node_area(nodes, out[j]);
+                float a = node_area(nodes, out[j], scale);
                 if (a > best_a) { best_a = a; best = (int)j; }
             }
             if (best < 0) break;

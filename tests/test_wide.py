@@ -258,3 +258,25 @@ def test_kernels_under_oclgrind(capfd):
             wb.occluded(o, d, device=dev)
     err = capfd.readouterr().err
     assert "Invalid" not in err and "race" not in err.lower(), err[:2000]
+
+
+@pytest.mark.parametrize("scale", [1e-30, 1e-20, 1e20, 1e30])
+def test_collapse_sah_does_not_depend_on_the_scene_scale(scale):
+    """The collapse's areas are taken in units of the root's largest extent: at 1e20
+    units float32 areas overflowed (the SAH collapse came out at 872 against 31 for a
+    tree the greedy one makes at 33), at 1e-30 they vanished (no collapse choice at
+    all). The wide tree of a scaled binary tree is then as good as at unit scale, and
+    the SAH collapse no worse than the greedy one."""
+    mesh = scenes.icosphere(3)
+    bvh = bvhcl.build(mesh, method="lbvh")
+    big = bvhcl.Mesh((mesh.vertices.astype(np.float64) * scale).astype(np.float32), mesh.faces)
+    scaled = bvhcl.build(big, method="lbvh")
+    for w in (4, 8):
+        want = bvh.collapse(w).stats()["sah"]
+        got = scaled.collapse(w)
+        got.validate()
+        # the scaled binary tree may differ (the builders' own float32 costs), so compare
+        # each collapse with its own binary tree's greedy collapse and its SAH
+        assert got.stats()["sah"] <= scaled.collapse(w, method="greedy").stats()["sah"] * (1 + 1e-6)
+        if scaled.stats()["sah"] == pytest.approx(bvh.stats()["sah"], rel=1e-4):
+            assert got.stats()["sah"] == pytest.approx(want, rel=1e-4)
