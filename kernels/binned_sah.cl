@@ -30,6 +30,9 @@
 #endif
 #define AXIS_MEDIAN 3u
 #define STACK 128      /* > depth guard + log2(largest small subtree) */
+#ifndef EXACT_MAX
+#define EXACT_MAX 1024 /* nodes this small may get the exact split (binned_sah.py) */
+#endif
 
 inline float4 axis_scale(Box cb, uint nbins)
 {
@@ -257,6 +260,65 @@ kernel void expand_tasks(uint nf, global const uint *f_begin, global const uint 
 
 /* ---------------------------------------------------------------- small-node phase */
 
+/* Stable LSD radix sort of m ordered-float keys (8-bit digits), carrying each key's
+ * position in its low bits; returns the buffer holding the result. Digits that all
+ * keys share (most high ones: a node's centroids are close) are skipped. */
+inline ulong *sort_keys(ulong *key, ulong *tmp, uint m)
+{
+    uint count[256];
+    for (uint shift = 32; shift < 64; shift += 8) {
+        for (uint d = 0; d < 256; ++d) count[d] = 0;
+        for (uint i = 0; i < m; ++i) ++count[(uint)(key[i] >> shift) & 255u];
+        if (count[(uint)(key[0] >> shift) & 255u] == m) continue;
+        uint sum = 0;
+        for (uint d = 0; d < 256; ++d) { uint c = count[d]; count[d] = sum; sum += c; }
+        for (uint i = 0; i < m; ++i) tmp[count[(uint)(key[i] >> shift) & 255u]++] = key[i];
+        ulong *t = key; key = tmp; tmp = t;
+    }
+    return key;
+}
+
+/* The exact SAH split of the m <= EXACT_MAX records at boxes[0..m): every boundary
+ * between consecutive centroids along each axis with extent (s != 0), as the sweep
+ * builder evaluates them, ties between equal centroids broken by position. Cost and
+ * tie rule as the binned evaluation. Returns the axis (AXIS_MEDIAN if no axis has
+ * extent) and marks left[i] for the records that go left. */
+inline uint exact_split(global const Box *boxes, uint m, float4 s, float *best_cost,
+                        uchar *left)
+{
+    ulong keys[EXACT_MAX], tmp[EXACT_MAX];
+    float right_area[EXACT_MAX];
+    float best = INFINITY;
+    uint best_imb = 0xFFFFFFFFu, axis = AXIS_MEDIAN;
+    for (uint a = 0; a < 3; ++a) {
+        if (axis_of(s, a) == 0.0f) continue;
+        for (uint i = 0; i < m; ++i)
+            keys[i] = ((ulong)float_to_ordered(axis_of(centre(boxes[i]), a)) << 32) | i;
+        const ulong *key = sort_keys(keys, tmp, m);
+        Box acc = box_empty();
+        for (uint k = m - 1; k > 0; --k) {
+            acc = box_union(acc, boxes[(uint)key[k]]);
+            right_area[k] = box_area(acc.lo, acc.hi);
+        }
+        Box l = box_empty();
+        float a_best = INFINITY;
+        uint a_imb = 0xFFFFFFFFu, a_split = 0;
+        for (uint k = 1; k < m; ++k) {
+            l = box_union(l, boxes[(uint)key[k - 1]]);
+            float c = box_area(l.lo, l.hi) * (float)k + right_area[k] * (float)(m - k);
+            uint imb = 2 * k > m ? 2 * k - m : m - 2 * k;
+            if (better(c, imb, a_best, a_imb)) { a_best = c; a_imb = imb; a_split = k; }
+        }
+        if (better(a_best, a_imb, best, best_imb)) {
+            best = a_best; best_imb = a_imb; axis = a;
+            for (uint k = 0; k < m; ++k) left[(uint)key[k]] = k < a_split;
+        }
+    }
+    *best_cost = best;
+    return axis;
+}
+
+
 typedef struct { uint slot, begin, end, depth; float4 clo, chi; } Entry;
 
 kernel void build_small(uint ns, global const uint *sm_node, global const uint *sm_begin,
@@ -264,7 +326,7 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
                         global const uint *sm_info, global Box *boxes, global Box *boxes1,
                         global uint *prim_order, uint leaf_size, uint max_leaf_size,
                         float trav_cost, float isect_cost, uint depth_guard,
-                        global uint *n_desc)
+                        global const Box *root, float exact_frac, global uint *n_desc)
 {
     uint w = get_global_id(0);
     if (w >= ns) return;
@@ -283,6 +345,8 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
     stack[sp].clo = rcb.lo; stack[sp].chi = rcb.hi; ++sp;
     Box bins[3 * BINS];
     uint cnt[3 * BINS];
+    float exact_area = exact_frac * box_area(root->lo, root->hi);
+    if (!(exact_area > 0.0f && exact_area < INFINITY)) exact_area = INFINITY;  /* scale */
     while (sp) {
         Entry en = stack[--sp];
         uint b = en.begin, e = en.end, m = e - b;
@@ -333,6 +397,11 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
                 if (better(c, imb, best, best_imb)) { best = c; best_imb = imb; axis = a; split = k; }
             }
         }
+        /* Few primitives spread over a large area: the split decides much of the tree's
+         * cost and the exact one is cheap (builders/binned_sah.py EXACT_AREA). */
+        uchar left[EXACT_MAX];
+        int exact = axis != AXIS_MEDIAN && m <= EXACT_MAX && parent_area >= exact_area;
+        if (exact) axis = exact_split(boxes + b, m, s, &best, left);
         if (axis != AXIS_MEDIAN && m <= max_leaf_size &&
             trav_cost * parent_area + isect_cost * best >= isect_cost * (float)m * parent_area) {
             loc[en.slot] = (uint2)(RAW_LEAF | b, m);
@@ -361,13 +430,15 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
                 float4 cl = (float4)(0.0f), cr = (float4)(0.0f);
                 while (l < r) {
                     cl = centre(boxes[l]);
-                    if (bin_of(axis_of(cl, axis), lo, sc, nb) >= split) break;
+                    if (exact ? !left[l - b] : bin_of(axis_of(cl, axis), lo, sc, nb) >= split)
+                        break;
                     lcb.lo = vmin4(lcb.lo, cl); lcb.hi = vmax4(lcb.hi, cl);
                     ++l;
                 }
                 while (l < r) {
                     cr = centre(boxes[r - 1]);
-                    if (bin_of(axis_of(cr, axis), lo, sc, nb) < split) break;
+                    if (exact ? left[r - 1 - b] : bin_of(axis_of(cr, axis), lo, sc, nb) < split)
+                        break;
                     rcb2.lo = vmin4(rcb2.lo, cr); rcb2.hi = vmax4(rcb2.hi, cr);
                     --r;
                 }
@@ -377,6 +448,7 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
                 Box bl = boxes[l];
                 boxes[l] = boxes[r];
                 boxes[r] = bl;
+                if (exact) { uchar t = left[l - b]; left[l - b] = left[r - b]; left[r - b] = t; }
                 lcb.lo = vmin4(lcb.lo, cr); lcb.hi = vmax4(lcb.hi, cr);
                 rcb2.lo = vmin4(rcb2.lo, cl); rcb2.hi = vmax4(rcb2.hi, cl);
                 ++l;

@@ -86,6 +86,33 @@ def test_real_mesh_quality():
     assert sweep <= binned * 1.01 and binned <= sweep * 1.02, (sweep, binned)
 
 
+@pytest.mark.parametrize("bins", [4, 32])
+@pytest.mark.parametrize("scene", ["soup", "icosphere2", "slivers"])
+def test_exact_split_is_sweeps(monkeypatch, scene, bins):
+    # every node of at most EXACT_MAX primitives split exactly: the sweep's whole tree
+    mesh = {"soup": lambda: scenes.random_soup(800, seed=3), "icosphere2": lambda: scenes.icosphere(2),
+            "slivers": lambda: slivers(600)}[scene]()
+    assert mesh.n_faces <= binned_sah.EXACT_MAX
+    monkeypatch.setattr(binned_sah, "EXACT_AREA", 1e-30)
+    exact = bvhcl.build(mesh, method="binned_sah", bins=bins)
+    exact.validate()
+    sweep = bvhcl.build(mesh, method="sweep_sah").stats()["sah"]
+    assert exact.stats()["sah"] == pytest.approx(sweep, rel=1e-6)
+    monkeypatch.setattr(binned_sah, "EXACT_AREA", 0.0)       # 0: never exact
+    assert bvhcl.build(mesh, method="binned_sah", bins=bins).stats()["sah"] > sweep * (1 + 1e-4)
+
+
+def test_cad_quality_targets():
+    # the mesh where one large-area node decided 3.8% of the tree's cost (binned_sah.py)
+    path = real_mesh_path("cad_adis16480")
+    if path is None:
+        pytest.skip("cad_adis16480 not in the shared meshes")
+    mesh = bvhcl.Mesh.load(path)
+    sweep = bvhcl.build(mesh, method="sweep_sah").stats()["sah"]
+    assert bvhcl.build(mesh, method="binned_sah").stats()["sah"] <= sweep * 1.02
+    assert bvhcl.build(mesh, method="binned_sah", bins=8).stats()["sah"] <= sweep * 1.05
+
+
 @pytest.mark.parametrize("bad", [0, 1, binned_sah.MAX_BINS + 1, 2.5, "32", True, None])
 def test_bins_validated(bad):
     with pytest.raises(ValueError, match="bins"):

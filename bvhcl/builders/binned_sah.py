@@ -17,6 +17,14 @@ Two phases:
   subtree sequentially and in place, all in one launch at the end. Nodes of fewer than
   4 * bins primitives use max(4, N / 4) bins: evaluating 3 * bins candidates would cost
   more than binning the N primitives (SAH within ~0.5% on the meshes measured).
+  A small node of at most EXACT_MAX primitives whose box has at least EXACT_AREA of
+  the root's surface area is split exactly instead (every boundary between sorted
+  centroids, as sweep_sah): few primitives over a large area is where one split
+  decides much of the tree's cost, and where the exact one is cheap. Top-down SAH is
+  greedy, so a split a little worse there can cost far more below it: on cad_adis16480
+  one 253-primitive node at depth 2 with 99% of the root's area, binned 0.5% worse
+  than its exact split, left the tree 3.8% worse than sweep_sah's. SMALL_MIN >=
+  EXACT_MAX puts every such node in the small phase.
 
 Primitive records (box with the id in lo.w) move with every partition, so all passes
 stream through contiguous memory. Stage timings: setup (records, task lists), bin
@@ -34,7 +42,9 @@ from . import RawTree, register
 
 DEPTH_GUARD = 96          # then median splits: depth <= DEPTH_GUARD + 32 < traversal's 256
 TASK_SIZE = 8192          # primitives binned by one work-item in the large-node phase
-SMALL_MIN, SMALL_MAX = 512, 16384  # small-subtree threshold range (see _small_max)
+EXACT_MAX = 1024   # nodes of at most this many primitives may get the exact split
+EXACT_AREA = 0.01  # ... when their box has at least this share of the root's area
+SMALL_MIN, SMALL_MAX = EXACT_MAX, 16384  # small-subtree threshold range (see _small_max)
 SMALL_DIV = 32     # n / SMALL_DIV: leaves >= ~32 subtrees to balance over the cores
 MAX_BINS = 128
 MAX_PRIMS = 1 << 30     # ids ride in the records' lo.w (kernels/binned_sah.cl ID_TAG)
@@ -61,7 +71,7 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
     dev, n = geom.dev, geom.n
     if n >= MAX_PRIMS:
         raise ValueError(f"mesh: binned_sah supports fewer than {MAX_PRIMS} triangles, got {n}")
-    ks = dev.kernels("binned_sah.cl", BINS=bins)
+    ks = dev.kernels("binned_sah.cl", BINS=bins, EXACT_MAX=EXACT_MAX)
     ct, ci = float(cost.traversal_cost), float(cost.intersection_cost)
     small_max = max(_small_max(n), policy.max_leaf_size + 1)
 
@@ -71,6 +81,7 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
     prim_order = dev.empty(4 * n)
     raw = dev.empty(8 * max(1, 2 * n - 1))
     cb_root = reduce_bounds(dev, geom.centroids, n, timer, points=True)   # box centres
+    root_box = reduce_bounds(dev, geom.boxes, n, timer)
 
     # small-node list: node, begin, end, info (uint), centroid bounds (Box); grown on demand
     sm = _SmallList(dev, min(n, 4 * (n // small_max) + 64))
@@ -132,7 +143,8 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
 
     n_desc = dev.empty(4 * n_small)
     dev.run(ks["build_small"], n_small, n_small, *sm.bufs[:3], sm.cb, sm.bufs[3], rec[0], rec[1],
-            prim_order, policy.leaf_size, policy.max_leaf_size, ct, ci, DEPTH_GUARD, n_desc,
+            prim_order, policy.leaf_size, policy.max_leaf_size, ct, ci, DEPTH_GUARD, root_box,
+            EXACT_AREA, n_desc,
             local=1, timer=timer, stage="small")
     desc_first = dev.empty(4 * n_small)
     n_raw = next_node + exclusive_scan(dev, n_desc, n_small, out=desc_first, timer=timer,
