@@ -124,6 +124,17 @@ def boxes(k: int = 6) -> Mesh:
     return Mesh.from_trimesh(trimesh.util.concatenate(parts))
 
 
+def big_floor(extent: float = 1e3, subdivisions: int = 3) -> Mesh:
+    """A unit sphere above a floor of two triangles 2 * extent wide: rays from near the
+    floor hit it at a t far below its corners' distances, where the watertight test's
+    float32 t loses digits (kernels/ray.h refine_t)."""
+    e = float(extent)
+    floor = np.array([[[-e, -e, 0], [e, -e, 0], [e, e, 0]], [[-e, -e, 0], [e, e, 0], [-e, e, 0]]])
+    s = scenes.icosphere(subdivisions)
+    ball = s.vertices.astype(np.float64)[s.faces] + np.array([0.0, 0.0, 1.5])
+    return Mesh.from_triangles(np.concatenate([floor, ball]))
+
+
 def soup(n: int = 5000, seed: int = 0) -> Mesh:
     """Random triangle soup (bvhcl.scenes.random_soup)."""
     return scenes.random_soup(n, seed=seed, size=0.08)
@@ -191,6 +202,7 @@ def cases(small: bool = False) -> list[Case]:
         Case("coplanar", lambda: coplanar_overlap(300 if small else 1000)),
         Case("boxes", lambda: boxes(3 if small else 6), True),
         Case("soup", lambda: soup(1000 if small else 5000)),
+        Case("big_floor", lambda: big_floor(1e3, sub)),
     ]
     if not small:
         out += [Case("hull_bunny", lambda: hull("stanford_bunny"), True),

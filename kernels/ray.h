@@ -114,6 +114,32 @@ ALWAYS_INLINE bool tri_hit(global const float *tri8, uint k, const Ray *r, float
     return true;
 }
 
+#if defined(HAVE_FP64) && !defined(ANY_HIT)
+/* The closest hit's t again, in double, from the triangle's plane: Woop's T sums
+ * products of the corners' distances from the origin, so a triangle large against its
+ * distance (a floor under the origin) loses digits in float (Sponza, random rays: t
+ * relative error p99 3.9e-6, max 1.4e-2, where Embree's are 1.7e-7 and 4.0e-4). In
+ * double the float inputs' differences and the plane normal are exact or nearly, so t
+ * comes out correctly rounded but for extreme cases. Which triangle is hit is still
+ * the watertight test's decision; a refined t outside [tmin, tmax) (a hit at the
+ * range's edge) keeps the test's t. */
+inline float refine_t(global const float *tri8, uint k, float3 o, float3 d, float tmin,
+                      float tmax, float t)
+{
+    double ax = (double)tri8[tri8_at(k, 0, 0)], ay = (double)tri8[tri8_at(k, 0, 1)];
+    double az = (double)tri8[tri8_at(k, 0, 2)];
+    double ux = (double)tri8[tri8_at(k, 1, 0)] - ax, uy = (double)tri8[tri8_at(k, 1, 1)] - ay;
+    double uz = (double)tri8[tri8_at(k, 1, 2)] - az;
+    double vx = (double)tri8[tri8_at(k, 2, 0)] - ax, vy = (double)tri8[tri8_at(k, 2, 1)] - ay;
+    double vz = (double)tri8[tri8_at(k, 2, 2)] - az;
+    double nx = uy * vz - uz * vy, ny = uz * vx - ux * vz, nz = ux * vy - uy * vx;
+    double den = nx * (double)d.x + ny * (double)d.y + nz * (double)d.z;
+    double num = nx * (ax - (double)o.x) + ny * (ay - (double)o.y) + nz * (az - (double)o.z);
+    float tp = (float)(num / den);
+    return tp >= tmin && tp < tmax ? tp : t;      /* NaN (den 0) fails both */
+}
+#endif
+
 /* Ray i's result as both traversals return it, in four planes of n_rays values each
  * (t, prim as int bits, u, v), so the host reads all results with one command and hands
  * the planes out as they are (interleaved per ray, splitting them cost the host ~0.6 ms

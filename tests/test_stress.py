@@ -83,6 +83,25 @@ def test_precision_distribution():
         assert np.median(ulp) <= 1.0 and np.percentile(ulp, 99) <= 16, np.percentile(ulp, [50, 99])
 
 
+def test_t_correctly_rounded_near_a_large_triangle():
+    """Rays from just above a floor 2000 wide hit it at t ~ 1 while its corners are
+    ~1000 away: the watertight test's float32 t was off by up to 6e4 ulps there (Embree
+    ~12); with fp64 the closest hit's t is re-derived from the plane (ray.h refine_t)
+    and is within half an ulp of the float64 t, in every layout."""
+    if not bvhcl.get_device().has_fp64:
+        pytest.skip("refine_t needs cl_khr_fp64")
+    from bvhcl import rays
+    mesh = stress.big_floor(1e3, 2)
+    o, d = rays.random_rays(mesh, 20_000, seed=5)
+    _, ts = trees(mesh, METHODS[0])
+    for name, tree in ts:
+        hits = tree.intersect(o, d)
+        assert (hits.prim <= 1).sum() > 5000             # the floor is faces 0 and 1
+        ulp = stress.ulp_errors(hits.t, stress.reintersect64(mesh, o, d, hits.prim))
+        assert ulp.max() <= 0.5 + 1e-9, (name, ulp.max())
+        assert (hits.t >= 0).all()
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_ray_sets_against_embree(method):
     """Axis-parallel, long, on-surface (tmin) and tmin > tmax rays on a closed sphere."""
