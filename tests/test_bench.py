@@ -113,3 +113,32 @@ def test_spent_budget_skips_instead_of_running(tmp_path):
     rows = json.loads((tmp_path / "results.json").read_text())["rows"]
     assert rows and all("time budget" in r["skipped"] for r in rows)
     assert "time budget" in (tmp_path / "summary.md").read_text()
+
+
+def test_quantized_experiment_is_conservative_and_traces_the_same():
+    """bench/bench_quantized.py: every dequantised child box contains the exact one, and
+    its patched kernel gives the uncompressed layout's hits."""
+    import importlib.util
+    import pathlib
+    import numpy as np
+    from bvhcl import rays, scenes
+    path = pathlib.Path(__file__).resolve().parents[1] / "bench" / "bench_quantized.py"
+    spec = importlib.util.spec_from_file_location("bench_quantized", path)
+    bq = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bq)
+    mesh = scenes.icosphere(3)
+    wide = bvhcl.build(mesh).collapse(8)
+    q, misses = bq.quantize(wide.nodes)
+    assert misses == 0 and q.shape == (wide.n_nodes, bq.NODE_BYTES)
+    import pyopencl as cl
+    from bvhcl.device import load_source
+    from bvhcl.traverse import query_defines
+    from bvhcl.wide import stack_size
+    dev, (_, tri8_buf, prims_buf) = wide._device_buffers()
+    defines = query_defines(False, True, True, WIDTH=8, STACK_SIZE=stack_size(8, wide.depth))
+    k = cl.Program(dev.context, bq._patch(load_source("traverse_wide.cl"))).build(
+        options=dev.build_options(defines)).trace_wide
+    o, d = rays.random_rays(mesh, 4000, seed=1)
+    got, _ = bq.trace(dev, k, dev.to_device(q), wide.n_nodes, tri8_buf, prims_buf, o, d)
+    want = wide.intersect(o, d)
+    assert (got.prim == want.prim).all() and np.array_equal(got.t, want.t)
