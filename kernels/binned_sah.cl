@@ -33,6 +33,9 @@
 #ifndef EXACT_MAX
 #define EXACT_MAX 1024 /* nodes this small may get the exact split (binned_sah.py) */
 #endif
+#ifndef EXACT_BUDGET
+#define EXACT_BUDGET 3 /* exact splits per subtree: at most this many times its primitives */
+#endif
 
 inline float4 axis_scale(Box cb, uint nbins)
 {
@@ -260,16 +263,29 @@ kernel void expand_tasks(uint nf, global const uint *f_begin, global const uint 
 
 /* ---------------------------------------------------------------- small-node phase */
 
-/* Stable LSD radix sort of m ordered-float keys (8-bit digits), carrying each key's
- * position in its low bits; returns the buffer holding the result. Digits that all
- * keys share (most high ones: a node's centroids are close) are skipped. */
+/* Sort of m ordered-float keys carrying each key's position in their low bits (so all
+ * distinct): insertion sort up to SORT_INSERTION keys, else a stable LSD radix sort of
+ * the float bits (8-bit digits; digits all keys share, most high ones as a node's
+ * centroids are close, are skipped). Returns the buffer holding the result. */
+#define SORT_INSERTION 48
 inline ulong *sort_keys(ulong *key, ulong *tmp, uint m)
 {
+    if (m <= SORT_INSERTION) {      /* the 256 counters would cost more than the keys */
+        for (uint i = 1; i < m; ++i) {
+            ulong k = key[i];
+            uint j = i;
+            for (; j > 0 && key[j - 1] > k; --j) key[j] = key[j - 1];
+            key[j] = k;
+        }
+        return key;
+    }
+    uint any = 0u, all = 0xFFFFFFFFu;       /* digits every key shares need no pass */
+    for (uint i = 0; i < m; ++i) { uint h = (uint)(key[i] >> 32); any |= h; all &= h; }
     uint count[256];
     for (uint shift = 32; shift < 64; shift += 8) {
+        if ((((any ^ all) >> (shift - 32)) & 255u) == 0u) continue;
         for (uint d = 0; d < 256; ++d) count[d] = 0;
         for (uint i = 0; i < m; ++i) ++count[(uint)(key[i] >> shift) & 255u];
-        if (count[(uint)(key[0] >> shift) & 255u] == m) continue;
         uint sum = 0;
         for (uint d = 0; d < 256; ++d) { uint c = count[d]; count[d] = sum; sum += c; }
         for (uint i = 0; i < m; ++i) tmp[count[(uint)(key[i] >> shift) & 255u]++] = key[i];
@@ -319,7 +335,7 @@ inline uint exact_split(global const Box *boxes, uint m, float4 s, float *best_c
 }
 
 
-typedef struct { uint slot, begin, end, depth; float4 clo, chi; } Entry;
+typedef struct { uint slot, begin, end, depth, budget; float4 clo, chi; } Entry;
 
 kernel void build_small(uint ns, global const uint *sm_node, global const uint *sm_begin,
                         global const uint *sm_end, global const Box *sm_cb,
@@ -345,8 +361,10 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
     stack[sp].clo = rcb.lo; stack[sp].chi = rcb.hi; ++sp;
     Box bins[3 * BINS];
     uint cnt[3 * BINS];
+    /* a root area that overflows or vanishes (scene scale), or exact_frac 0: no exact
+     * splits (parent_area >= INFINITY can hold, so the budget is what turns them off) */
     float exact_area = exact_frac * box_area(root->lo, root->hi);
-    if (!(exact_area > 0.0f && exact_area < INFINITY)) exact_area = INFINITY;  /* scale */
+    stack[0].budget = exact_area > 0.0f && exact_area < INFINITY ? EXACT_BUDGET * (re - rb) : 0u;
     while (sp) {
         Entry en = stack[--sp];
         uint b = en.begin, e = en.end, m = e - b;
@@ -400,8 +418,16 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
         /* Few primitives spread over a large area: the split decides much of the tree's
          * cost and the exact one is cheap (builders/binned_sah.py EXACT_AREA). */
         uchar left[EXACT_MAX];
-        int exact = axis != AXIS_MEDIAN && m <= EXACT_MAX && parent_area >= exact_area;
-        if (exact) axis = exact_split(boxes + b, m, s, &best, left);
+        uint budget = en.budget;
+        int exact = axis != AXIS_MEDIAN && m <= EXACT_MAX && parent_area >= exact_area &&
+                    m <= budget;
+        if (exact) {
+            float ex_best;
+            uint ex_axis = exact_split(boxes + b, m, s, &ex_best, left);
+            budget -= m;
+            /* costs that overflow (areas near FLT_MAX) decide nothing: keep the bins' */
+            if (ex_best < INFINITY) { axis = ex_axis; best = ex_best; } else exact = 0;
+        }
         if (axis != AXIS_MEDIAN && m <= max_leaf_size &&
             trav_cost * parent_area + isect_cost * best >= isect_cost * (float)m * parent_area) {
             loc[en.slot] = (uint2)(RAW_LEAF | b, m);
@@ -458,10 +484,14 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
         uint cs = used;
         used += 2;
         loc[en.slot] = (uint2)(cs, cs + 1);
+        /* what is left of the exact-split budget goes to the children by their sizes */
+        uint right_budget = (uint)((ulong)budget * (e - mid) / m);
         stack[sp].slot = cs + 1; stack[sp].begin = mid; stack[sp].end = e;
-        stack[sp].depth = en.depth + 1; stack[sp].clo = rcb2.lo; stack[sp].chi = rcb2.hi; ++sp;
+        stack[sp].depth = en.depth + 1; stack[sp].clo = rcb2.lo; stack[sp].chi = rcb2.hi;
+        stack[sp].budget = right_budget; ++sp;
         stack[sp].slot = cs; stack[sp].begin = b; stack[sp].end = mid;
-        stack[sp].depth = en.depth + 1; stack[sp].clo = lcb.lo; stack[sp].chi = lcb.hi; ++sp;
+        stack[sp].depth = en.depth + 1; stack[sp].clo = lcb.lo; stack[sp].chi = lcb.hi;
+        stack[sp].budget = budget - right_budget; ++sp;
     }
     for (uint p = rb; p < re; ++p) prim_order[p] = rec_id(boxes[p]);
     n_desc[w] = used - 1;      /* place_small copies the subtree once these are scanned */

@@ -121,8 +121,7 @@ ALWAYS_INLINE bool tri_hit(global const float *tri8, uint k, const Ray *r, float
  * relative error p99 3.9e-6, max 1.4e-2, where Embree's are 1.7e-7 and 4.0e-4). In
  * double the float inputs' differences and the plane normal are exact or nearly, so t
  * comes out correctly rounded but for extreme cases. Which triangle is hit is still
- * the watertight test's decision; a refined t outside [tmin, tmax) (a hit at the
- * range's edge) keeps the test's t. */
+ * the watertight test's decision, so the result is kept inside [tmin, tmax). */
 inline float refine_t(global const float *tri8, uint k, float3 o, float3 d, float tmin,
                       float tmax, float t)
 {
@@ -136,7 +135,14 @@ inline float refine_t(global const float *tri8, uint k, float3 o, float3 d, floa
     double den = nx * (double)d.x + ny * (double)d.y + nz * (double)d.z;
     double num = nx * (ax - (double)o.x) + ny * (ay - (double)o.y) + nz * (az - (double)o.z);
     float tp = (float)(num / den);
-    return tp >= tmin && tp < tmax ? tp : t;      /* NaN (den 0) fails both */
+    /* the test's own t where double gives no answer (den 0: edge-on in double; inf,
+     * NaN) or where the test found the origin exactly on the plane (T = 0: keep 0) */
+    if (!(tp > -INFINITY && tp < INFINITY) || t == 0.0f) tp = t;
+    /* the watertight test accepted the hit in [tmin, tmax): a t that rounds outside
+     * (its own or the plane's) is reported at the range's edge */
+    if (tp < tmin) tp = tmin;
+    if (tp >= tmax) tp = nextafter(tmax, -INFINITY);
+    return tp;
 }
 #endif
 

@@ -94,12 +94,46 @@ def test_exact_split_is_sweeps(monkeypatch, scene, bins):
             "slivers": lambda: slivers(600)}[scene]()
     assert mesh.n_faces <= binned_sah.EXACT_MAX
     monkeypatch.setattr(binned_sah, "EXACT_AREA", 1e-30)
+    monkeypatch.setattr(binned_sah, "EXACT_BUDGET", 1 << 16)     # no budget either
     exact = bvhcl.build(mesh, method="binned_sah", bins=bins)
     exact.validate()
     sweep = bvhcl.build(mesh, method="sweep_sah").stats()["sah"]
     assert exact.stats()["sah"] == pytest.approx(sweep, rel=1e-6)
     monkeypatch.setattr(binned_sah, "EXACT_AREA", 0.0)       # 0: never exact
     assert bvhcl.build(mesh, method="binned_sah", bins=bins).stats()["sah"] > sweep * (1 + 1e-4)
+
+
+@pytest.mark.parametrize("scale", [1e18, 1e19, 1e20, 1e30])
+def test_exact_split_never_worse_at_huge_scales(monkeypatch, scale):
+    # areas overflow float32: the exact split must fall back to the bins' choice (its
+    # inf costs would pick slabs along x), and be off when the root's area overflows
+    for mesh in (scenes.icosphere(3), scenes.random_soup(800, seed=3)):
+        big = bvhcl.Mesh(mesh.vertices.astype(np.float64) * scale, mesh.faces)
+        with_exact = bvhcl.build(big, method="binned_sah")
+        with_exact.validate()
+        monkeypatch.setattr(binned_sah, "EXACT_AREA", 0.0)
+        without = bvhcl.build(big, method="binned_sah").stats()["sah"]
+        monkeypatch.undo()
+        assert with_exact.stats()["sah"] <= without * (1 + 1e-6), (scale, mesh.n_faces)
+
+
+def test_exact_split_budget_bounds_the_work(monkeypatch):
+    # triangles spanning the whole scene: every small node qualifies by area, and the
+    # budget (about EXACT_BUDGET levels per subtree) is what keeps the build cheap
+    # there (not timed here: 0 turns the exact splits off, unbounded gives the sweep)
+    rng = np.random.default_rng(0)
+    mesh = bvhcl.Mesh.from_triangles(rng.uniform(-1, 1, (1000, 3, 3)))   # one small subtree
+    sah = {}
+    for budget in (0, binned_sah.EXACT_BUDGET, 1 << 16):
+        monkeypatch.setattr(binned_sah, "EXACT_BUDGET", budget)
+        bvh = bvhcl.build(mesh, method="binned_sah")
+        bvh.validate()
+        sah[budget] = bvh.stats()["sah"]
+    sweep = bvhcl.build(mesh, method="sweep_sah").stats()["sah"]
+    assert sah[1 << 16] == pytest.approx(sweep, rel=1e-6)   # unbounded: the sweep's tree
+    monkeypatch.setattr(binned_sah, "EXACT_AREA", 0.0)
+    assert sah[0] == bvhcl.build(mesh, method="binned_sah").stats()["sah"]   # 0: none
+    assert sah[0] > sah[1 << 16] * 1.001
 
 
 def test_cad_quality_targets():

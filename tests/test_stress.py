@@ -102,6 +102,52 @@ def test_t_correctly_rounded_near_a_large_triangle():
         assert (hits.t >= 0).all()
 
 
+def test_refined_t_keeps_the_contract():
+    """refine_t's edge cases: t stays in [tmin, tmax) when tmin/tmax sit on the exact
+    hit distance, a ray starting on a vertex reports t = 0, and an edge-on triangle
+    (plane normal . direction exactly 0 in double) never gives an infinite t, even
+    with tmin = -inf."""
+    from bvhcl import rays
+    from bvhcl.reference import brute_force
+    mesh = scenes.icosphere(3)
+    bvh = bvhcl.build(mesh, method=METHODS[0])
+    o, d = rays.random_rays(mesh, 4000, seed=3)
+    bf = brute_force(mesh, o, d)
+    ok = bf.prim >= 0
+    o, d = o[ok], d[ok]
+    edge = stress.reintersect64(mesh, o, d, bf.prim[ok]).astype(np.float32)
+    for k in (-1, 0, 1):
+        e = edge.copy()
+        for _ in range(abs(k)):
+            e = np.nextafter(e, np.float32(np.inf if k > 0 else -np.inf))
+        h = bvh.intersect(o, d, tmax=e)
+        assert (h.t[h.prim >= 0] < e[h.prim >= 0]).all(), k
+        h = bvh.intersect(o, d, tmin=e)
+        assert (h.t[h.prim >= 0] >= e[h.prim >= 0]).all(), k
+    rng = np.random.default_rng(1)
+    tris = rng.uniform(-1, 1, (200, 3, 3)).astype(np.float32) + \
+        (np.arange(200)[:, None, None] * 3.0).astype(np.float32)
+    own = bvhcl.build(bvhcl.Mesh.from_triangles(tris), method=METHODS[0])
+    for v in range(3):
+        start = tris[:, v].copy()
+        toward = (tris.mean(axis=1) - start + rng.normal(0, 0.3, (200, 3))).astype(np.float32)
+        h = own.intersect(start, toward)
+        mine = h.prim == np.arange(200)
+        assert mine.sum() > 150 and (h.t[mine] == 0).all(), v
+    # (y, z) of every corner on the line y = 3 z, rays along +x in that plane
+    z = rng.integers(-64, 64, (500, 3)).astype(np.float64) / 16
+    x = rng.uniform(-1, 1, (500, 3)) + (np.arange(500) * 10.0)[:, None]
+    flat_on = bvhcl.build(bvhcl.Mesh.from_triangles(np.stack([x, 3 * z, z], axis=-1)),
+                          method=METHODS[0])
+    oz = rng.uniform(z.min(axis=1), z.max(axis=1)).astype(np.float32)
+    start = np.stack([np.arange(500) * 10.0 - 5.0,
+                      3 * oz.astype(np.float64) + rng.normal(0, 1e-7, 500), oz], 1).astype(np.float32)
+    along = np.tile(np.float32([1, 0, 0]), (500, 1))
+    for tmin in (0.0, -np.inf):
+        h = flat_on.intersect(start, along, tmin=tmin, tmax=8.0)
+        assert np.isfinite(h.t[h.prim >= 0]).all(), tmin
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_ray_sets_against_embree(method):
     """Axis-parallel, long, on-surface (tmin) and tmin > tmax rays on a closed sphere."""

@@ -44,6 +44,7 @@ DEPTH_GUARD = 96          # then median splits: depth <= DEPTH_GUARD + 32 < trav
 TASK_SIZE = 8192          # primitives binned by one work-item in the large-node phase
 EXACT_MAX = 1024   # nodes of at most this many primitives may get the exact split
 EXACT_AREA = 0.01  # ... when their box has at least this share of the root's area
+EXACT_BUDGET = 3   # ... while a subtree's exact splits have seen < 3x its primitives
 SMALL_MIN, SMALL_MAX = EXACT_MAX, 16384  # small-subtree threshold range (see _small_max)
 SMALL_DIV = 32     # n / SMALL_DIV: leaves >= ~32 subtrees to balance over the cores
 MAX_BINS = 128
@@ -71,7 +72,7 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
     dev, n = geom.dev, geom.n
     if n >= MAX_PRIMS:
         raise ValueError(f"mesh: binned_sah supports fewer than {MAX_PRIMS} triangles, got {n}")
-    ks = dev.kernels("binned_sah.cl", BINS=bins, EXACT_MAX=EXACT_MAX)
+    ks = dev.kernels("binned_sah.cl", BINS=bins, EXACT_MAX=EXACT_MAX, EXACT_BUDGET=EXACT_BUDGET)
     ct, ci = float(cost.traversal_cost), float(cost.intersection_cost)
     small_max = max(_small_max(n), policy.max_leaf_size + 1)
 
