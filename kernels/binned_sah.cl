@@ -342,7 +342,7 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
                         global const uint *sm_info, global Box *boxes, global Box *boxes1,
                         global uint *prim_order, uint leaf_size, uint max_leaf_size,
                         float trav_cost, float isect_cost, uint depth_guard,
-                        global const Box *root, float exact_frac, global uint *n_desc)
+                        global const Box *root, float exact_frac, float exact_density, global uint *n_desc)
 {
     uint w = get_global_id(0);
     if (w >= ns) return;
@@ -363,7 +363,9 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
     uint cnt[3 * BINS];
     /* a root area that overflows or vanishes (scene scale), or exact_frac 0: no exact
      * splits (parent_area >= INFINITY can hold, so the budget is what turns them off) */
-    float exact_area = exact_frac * box_area(root->lo, root->hi);
+    float root_area = box_area(root->lo, root->hi);
+    float exact_area = exact_frac * root_area;
+    float per_prim = exact_density * root_area;   /* exact_density = beta / n */
     stack[0].budget = exact_area > 0.0f && exact_area < INFINITY ? EXACT_BUDGET * (re - rb) : 0u;
     while (sp) {
         Entry en = stack[--sp];
@@ -416,11 +418,12 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
             }
         }
         /* Few primitives spread over a large area: the split decides much of the tree's
-         * cost and the exact one is cheap (builders/binned_sah.py EXACT_AREA). */
+         * cost and the exact one is cheap (builders/binned_sah.py EXACT_AREA,
+         * EXACT_DENSITY, EXACT_BUDGET). */
         uchar left[EXACT_MAX];
         uint budget = en.budget;
         int exact = axis != AXIS_MEDIAN && m <= EXACT_MAX && parent_area >= exact_area &&
-                    m <= budget;
+                    parent_area >= per_prim * (float)m && m <= budget;
         if (exact) {
             float ex_best;
             uint ex_axis = exact_split(boxes + b, m, s, &ex_best, left);

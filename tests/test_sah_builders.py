@@ -94,7 +94,8 @@ def test_exact_split_is_sweeps(monkeypatch, scene, bins):
             "slivers": lambda: slivers(600)}[scene]()
     assert mesh.n_faces <= binned_sah.EXACT_MAX
     monkeypatch.setattr(binned_sah, "EXACT_AREA", 1e-30)
-    monkeypatch.setattr(binned_sah, "EXACT_BUDGET", 1 << 16)     # no budget either
+    monkeypatch.setattr(binned_sah, "EXACT_DENSITY", 0.0)        # nor density
+    monkeypatch.setattr(binned_sah, "EXACT_BUDGET", 1 << 16)     # nor budget
     exact = bvhcl.build(mesh, method="binned_sah", bins=bins)
     exact.validate()
     sweep = bvhcl.build(mesh, method="sweep_sah").stats()["sah"]
@@ -123,6 +124,7 @@ def test_exact_split_budget_bounds_the_work(monkeypatch):
     # there (not timed here: 0 turns the exact splits off, unbounded gives the sweep)
     rng = np.random.default_rng(0)
     mesh = bvhcl.Mesh.from_triangles(rng.uniform(-1, 1, (1000, 3, 3)))   # one small subtree
+    monkeypatch.setattr(binned_sah, "EXACT_DENSITY", 0.0)
     sah = {}
     for budget in (0, binned_sah.EXACT_BUDGET, 1 << 16):
         monkeypatch.setattr(binned_sah, "EXACT_BUDGET", budget)

@@ -18,13 +18,21 @@ Two phases:
   4 * bins primitives use max(4, N / 4) bins: evaluating 3 * bins candidates would cost
   more than binning the N primitives (SAH within ~0.5% on the meshes measured).
   A small node of at most EXACT_MAX primitives whose box has at least EXACT_AREA of
-  the root's surface area is split exactly instead (every boundary between sorted
-  centroids, as sweep_sah): few primitives over a large area is where one split
-  decides much of the tree's cost, and where the exact one is cheap. Top-down SAH is
+  the root's surface area, and at least EXACT_DENSITY times the scene's area per
+  primitive (root area / n) per primitive of its own, is split exactly instead (every
+  boundary between sorted centroids, as sweep_sah): few primitives over a large area
+  is where one split decides much of the tree's cost, and where the exact one is
+  cheap. (Without the density rule engine_2cylinder's many long parts qualified: its
+  small phase took 1.5x for 0.1% SAH.) Top-down SAH is
   greedy, so a split a little worse there can cost far more below it: on cad_adis16480
   one 253-primitive node at depth 2 with 99% of the root's area, binned 0.5% worse
   than its exact split, left the tree 3.8% worse than sweep_sah's. SMALL_MIN >=
-  EXACT_MAX puts every such node in the small phase.
+  EXACT_MAX puts every such node in the small phase. An exact split costs ~5x binning
+  per primitive, so each subtree has a budget of EXACT_BUDGET times its primitives,
+  handed down to the children by their sizes (about the top three levels where nodes
+  qualify): where every node does (triangles spanning the scene) the small phase then
+  takes 1.6x instead of 3x. Costs that overflow float32 (scenes near 1e19 units)
+  keep the binned choice.
 
 Primitive records (box with the id in lo.w) move with every partition, so all passes
 stream through contiguous memory. Stage timings: setup (records, task lists), bin
@@ -44,7 +52,8 @@ DEPTH_GUARD = 96          # then median splits: depth <= DEPTH_GUARD + 32 < trav
 TASK_SIZE = 8192          # primitives binned by one work-item in the large-node phase
 EXACT_MAX = 1024   # nodes of at most this many primitives may get the exact split
 EXACT_AREA = 0.01  # ... when their box has at least this share of the root's area
-EXACT_BUDGET = 3   # ... while a subtree's exact splits have seen < 3x its primitives
+EXACT_DENSITY = 16.0  # ... and at least 16x the area per primitive of the whole scene
+EXACT_BUDGET = 3   # ... within a budget of 3x each subtree's primitives (above)
 SMALL_MIN, SMALL_MAX = EXACT_MAX, 16384  # small-subtree threshold range (see _small_max)
 SMALL_DIV = 32     # n / SMALL_DIV: leaves >= ~32 subtrees to balance over the cores
 MAX_BINS = 128
@@ -145,7 +154,7 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
     n_desc = dev.empty(4 * n_small)
     dev.run(ks["build_small"], n_small, n_small, *sm.bufs[:3], sm.cb, sm.bufs[3], rec[0], rec[1],
             prim_order, policy.leaf_size, policy.max_leaf_size, ct, ci, DEPTH_GUARD, root_box,
-            EXACT_AREA, n_desc,
+            EXACT_AREA, float(EXACT_DENSITY / n), n_desc,
             local=1, timer=timer, stage="small")
     desc_first = dev.empty(4 * n_small)
     n_raw = next_node + exclusive_scan(dev, n_desc, n_small, out=desc_first, timer=timer,
