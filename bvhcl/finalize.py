@@ -50,7 +50,7 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
         in_order = tree.boxes_in_order is not None
         dev.run(ks["raw_bottom_up"], n_raw, tree.raw, n_raw, tree.prim_order,
                 tree.boxes_in_order if in_order else geom.boxes, in_order, parent, visits,
-                bu.box, bu.meta, *collapse_rule(policy, cost, tree.sah_collapse),
+                bu.box, bu.meta, *collapse_rule(policy, cost, tree.sah_collapse, geom.area_scale),
                 timer=timer, stage="finalize")
     if tree.contiguous:
         nodes, n_nodes, prims, depth = _emit_range(geom, tree, bu, ks, timer)

@@ -1,6 +1,8 @@
 """Per-primitive bounds and centroids on the device (kernels/geometry.cl)."""
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +33,7 @@ class Geometry:
     faces: object
     boxes: object
     centroids: object
+    area_scale: float = 1.0   # power of two: scaled_area's s (kernels/bvh.h, area_scale())
 
 
 def upload(dev: Device, mesh: Mesh, timer: Timer) -> Geometry:
@@ -44,7 +47,22 @@ def upload(dev: Device, mesh: Mesh, timer: Timer) -> Geometry:
     ks = dev.kernels("geometry.cl")
     dev.run(ks["prim_bounds"], n, vbuf, fbuf, n, boxes, centroids, local=stream_local(dev),
             timer=timer, stage="bounds")
-    return Geometry(dev, n, vbuf, fbuf, boxes, centroids)
+    return Geometry(dev, n, vbuf, fbuf, boxes, centroids, area_scale(mesh.vertices))
+
+
+def area_scale(vertices) -> float:
+    """The power of two s with s * max|coordinate| in [1, 2): builders compare surface
+    areas in units scaled by s (kernels/bvh.h scaled_area), which keeps them finite and
+    normal from ~1e-30 to ~1e30 units where float32 areas of scene-sized boxes overflow
+    near 1e19 and vanish near 1e-19; a power of two scales every area by the same exact
+    factor, so trees at ordinary scales are bit-identical to unscaled ones."""
+    if len(vertices) == 0:
+        return 1.0
+    big = max(abs(float(vertices.max())), abs(float(vertices.min())))
+    if not big > 0.0:
+        return 1.0
+    _, e = math.frexp(big)                    # big = f * 2^e, f in [0.5, 1)
+    return math.ldexp(1.0, -max(-125, min(125, e - 1)))
 
 
 def reduce_bounds(dev: Device, buf, n: int, timer: Timer, points: bool = False):

@@ -106,7 +106,8 @@ kernel void split_large(uint nf, global const uint *f_node, global const uint *f
                         float trav_cost, float isect_cost, uint force_median,
                         uint next_base, global uint2 *raw, global uint *s_axis,
                         global uint *s_bin, global uint *t_loff, global uint *t_roff,
-                        global uint *ch_node, global uint *ch_begin, global uint *ch_end)
+                        global uint *ch_node, global uint *ch_begin, global uint *ch_end,
+                        float area_scale)
 {
     uint i = get_global_id(0);
     if (i >= nf) return;
@@ -134,7 +135,7 @@ kernel void split_large(uint nf, global const uint *f_node, global const uint *f
         Box acc = box_empty();
         for (uint k = BINS - 1; k > 0; --k) {
             acc.lo = vmin4(acc.lo, ab[k].lo); acc.hi = vmax4(acc.hi, ab[k].hi);
-            right_area[k] = box_area(acc.lo, acc.hi);
+            right_area[k] = scaled_area(acc.lo, acc.hi, area_scale);
         }
         Box left = box_empty();
         uint nl = 0;
@@ -142,7 +143,7 @@ kernel void split_large(uint nf, global const uint *f_node, global const uint *f
             left.lo = vmin4(left.lo, ab[k - 1].lo); left.hi = vmax4(left.hi, ab[k - 1].hi);
             nl += ac[k - 1];
             if (nl == 0 || nl == m) continue;
-            float c = box_area(left.lo, left.hi) * (float)nl + right_area[k] * (float)(m - nl);
+            float c = scaled_area(left.lo, left.hi, area_scale) * (float)nl + right_area[k] * (float)(m - nl);
             uint imb = 2 * nl > m ? 2 * nl - m : m - 2 * nl;
             if (better(c, imb, best, best_imb)) {
                 best = c; best_imb = imb; axis = a; split = k; n_left = nl;
@@ -299,8 +300,8 @@ inline ulong *sort_keys(ulong *key, ulong *tmp, uint m)
  * builder evaluates them, ties between equal centroids broken by position. Cost and
  * tie rule as the binned evaluation. Returns the axis (AXIS_MEDIAN if no axis has
  * extent) and marks left[i] for the records that go left. */
-inline uint exact_split(global const Box *boxes, uint m, float4 s, float *best_cost,
-                        uchar *left)
+inline uint exact_split(global const Box *boxes, uint m, float4 s, float area_scale,
+                        float *best_cost, uchar *left)
 {
     ulong keys[EXACT_MAX], tmp[EXACT_MAX];
     float right_area[EXACT_MAX];
@@ -314,14 +315,14 @@ inline uint exact_split(global const Box *boxes, uint m, float4 s, float *best_c
         Box acc = box_empty();
         for (uint k = m - 1; k > 0; --k) {
             acc = box_union(acc, boxes[(uint)key[k]]);
-            right_area[k] = box_area(acc.lo, acc.hi);
+            right_area[k] = scaled_area(acc.lo, acc.hi, area_scale);
         }
         Box l = box_empty();
         float a_best = INFINITY;
         uint a_imb = 0xFFFFFFFFu, a_split = 0;
         for (uint k = 1; k < m; ++k) {
             l = box_union(l, boxes[(uint)key[k - 1]]);
-            float c = box_area(l.lo, l.hi) * (float)k + right_area[k] * (float)(m - k);
+            float c = scaled_area(l.lo, l.hi, area_scale) * (float)k + right_area[k] * (float)(m - k);
             uint imb = 2 * k > m ? 2 * k - m : m - 2 * k;
             if (better(c, imb, a_best, a_imb)) { a_best = c; a_imb = imb; a_split = k; }
         }
@@ -342,7 +343,8 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
                         global const uint *sm_info, global Box *boxes, global Box *boxes1,
                         global uint *prim_order, uint leaf_size, uint max_leaf_size,
                         float trav_cost, float isect_cost, uint depth_guard,
-                        global const Box *root, float exact_frac, float exact_density, global uint *n_desc)
+                        global const Box *root, float exact_frac, float exact_density,
+                        float area_scale, global uint *n_desc)
 {
     uint w = get_global_id(0);
     if (w >= ns) return;
@@ -363,7 +365,7 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
     uint cnt[3 * BINS];
     /* a root area that overflows or vanishes (scene scale), or exact_frac 0: no exact
      * splits (parent_area >= INFINITY can hold, so the budget is what turns them off) */
-    float root_area = box_area(root->lo, root->hi);
+    float root_area = scaled_area(root->lo, root->hi, area_scale);
     float exact_area = exact_frac * root_area;
     float per_prim = exact_density * root_area;   /* exact_density = beta / n */
     stack[0].budget = exact_area > 0.0f && exact_area < INFINITY ? EXACT_BUDGET * (re - rb) : 0u;
@@ -402,17 +404,17 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
             Box acc = box_empty();
             for (uint k = nb - 1; k > 0; --k) {
                 acc = box_union(acc, ab[k]);
-                right_area[k] = box_area(acc.lo, acc.hi);
+                right_area[k] = scaled_area(acc.lo, acc.hi, area_scale);
             }
             acc = box_union(acc, ab[0]);
-            parent_area = box_area(acc.lo, acc.hi);
+            parent_area = scaled_area(acc.lo, acc.hi, area_scale);
             Box left = box_empty();
             uint nl = 0;
             for (uint k = 1; k < nb; ++k) {
                 left = box_union(left, ab[k - 1]);
                 nl += ac[k - 1];
                 if (nl == 0 || nl == m) continue;
-                float c = box_area(left.lo, left.hi) * (float)nl + right_area[k] * (float)(m - nl);
+                float c = scaled_area(left.lo, left.hi, area_scale) * (float)nl + right_area[k] * (float)(m - nl);
                 uint imb = 2 * nl > m ? 2 * nl - m : m - 2 * nl;
                 if (better(c, imb, best, best_imb)) { best = c; best_imb = imb; axis = a; split = k; }
             }
@@ -426,7 +428,7 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
                     parent_area >= per_prim * (float)m && m <= budget;
         if (exact) {
             float ex_best;
-            uint ex_axis = exact_split(boxes + b, m, s, &ex_best, left);
+            uint ex_axis = exact_split(boxes + b, m, s, area_scale, &ex_best, left);
             budget -= m;
             /* costs that overflow (areas near FLT_MAX) decide nothing: keep the bins' */
             if (ex_best < INFINITY) { axis = ex_axis; best = ex_best; } else exact = 0;

@@ -38,12 +38,14 @@ inline Box load_box(global const Box *node_box, uint i)
 typedef struct {
     float trav_cost, isect_cost;
     uint leaf_size, max_leaf_size, do_collapse;
+    float area_scale;             /* bvh.h scaled_area: costs in scaled units */
 } CollapseRule;
 
 /* A raw leaf of `count` primitives from `first`, its box b already their union. */
-inline void leaf_node(Box *b, uint2 *m, uint first, uint count, float isect_cost)
+inline void leaf_node(Box *b, uint2 *m, uint first, uint count, float isect_cost,
+                      float area_scale)
 {
-    b->lo.w = isect_cost * (float)count * box_area(b->lo, b->hi);
+    b->lo.w = isect_cost * (float)count * scaled_area(b->lo, b->hi, area_scale);
     b->hi.w = pack_count(count);
     *m = (uint2)(first, IS_LEAF);
 }
@@ -55,7 +57,7 @@ inline void combine(Box bl, uint2 ml, Box br, uint2 mr, CollapseRule cm, Box *b,
 {
     Box pb = box_union(bl, br);
     uint cnt = unpack_count(bl.hi.w) + unpack_count(br.hi.w);
-    float area = box_area(pb.lo, pb.hi);
+    float area = scaled_area(pb.lo, pb.hi, cm.area_scale);
     float inner = cm.trav_cost * area + bl.lo.w + br.lo.w;
     float leaf = cm.isect_cost * (float)cnt * area;
     bool make_leaf = cm.do_collapse && (ml.y & mr.y & IS_LEAF) &&

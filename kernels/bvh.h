@@ -92,6 +92,15 @@ inline float box_area(float4 lo, float4 hi)
     return 2.0f * (d.x * d.y + d.y * d.z + d.z * d.x);
 }
 
+/* box_area of the box scaled by s (the build's power-of-two area scale, bvhcl.geometry
+ * area_scale): builders compare areas of scene-sized boxes, which overflow float32 near
+ * 1e19 units and vanish near 1e-19; scaled by a power of two the comparisons are
+ * exactly those of box_area wherever box_area is finite and normal. */
+inline float scaled_area(float4 lo, float4 hi, float s)
+{
+    return box_area((float4)(0.0f), (hi - lo) * s);
+}
+
 inline Box box_empty(void)
 {
     Box b;

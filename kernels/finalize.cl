@@ -36,9 +36,11 @@ kernel void raw_bottom_up(global const uint2 *raw, uint n_raw, global const uint
                           global const uint *parent,
                           global uint *visits, global Box *node_box,
                           global uint2 *meta, float trav_cost, float isect_cost,
-                          uint leaf_size, uint max_leaf_size, uint do_collapse)
+                          uint leaf_size, uint max_leaf_size, uint do_collapse,
+                          float area_scale)
 {
-    CollapseRule cm = {trav_cost, isect_cost, leaf_size, max_leaf_size, do_collapse};
+    CollapseRule cm = {trav_cost, isect_cost, leaf_size, max_leaf_size, do_collapse,
+                       area_scale};
     uint i = get_global_id(0);
     if (i >= n_raw) return;
     uint2 r = raw[i];
@@ -48,7 +50,7 @@ kernel void raw_bottom_up(global const uint2 *raw, uint n_raw, global const uint
     for (uint k = first; k < first + r.y; ++k)
         b = box_union(b, prim_boxes[boxes_in_order ? k : prim_order[k]]);
     uint2 m;
-    leaf_node(&b, &m, first, r.y, isect_cost);
+    leaf_node(&b, &m, first, r.y, isect_cost, area_scale);
     store_node(node_box, meta, i, b, m);
     uint cur = i;
     for (;;) {

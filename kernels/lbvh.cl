@@ -96,9 +96,10 @@ kernel void lbvh_apetrei(global const morton_t *codes, uint n_, global const Box
                          global uint *ends, global uint *visits, global uint2 *raw,
                          global Box *node_box, global uint2 *meta, float trav_cost,
                          float isect_cost, uint leaf_size, uint max_leaf_size,
-                         uint do_collapse)
+                         uint do_collapse, float area_scale)
 {
-    CollapseRule cm = {trav_cost, isect_cost, leaf_size, max_leaf_size, do_collapse};
+    CollapseRule cm = {trav_cost, isect_cost, leaf_size, max_leaf_size, do_collapse,
+                       area_scale};
     int n = (int)n_;
     int i = (int)get_global_id(0);
     if (i >= n) return;
@@ -106,7 +107,7 @@ kernel void lbvh_apetrei(global const morton_t *codes, uint n_, global const Box
     raw[cur] = (uint2)(RAW_LEAF | (uint)i, 1u);
     Box b = boxes[i];
     uint2 m;
-    leaf_node(&b, &m, (uint)i, 1u, isect_cost);
+    leaf_node(&b, &m, (uint)i, 1u, isect_cost, area_scale);
     int l = i, r = i;
     bool is_left = is_left_child(codes, n, l, r);
     while (l > 0 || r < n - 1) {

@@ -30,7 +30,7 @@ inline float8 vmax8(float8 a, float8 b) { return a > b ? a : b; }
 kernel void ploc_init(global const Box *prim_boxes, global const uint *order, uint n,
                       global uint2 *raw, global uint *cl_node, global Box *cl_box,
                       global uint2 *cl_meta, global uint *state, global Box *node_box,
-                      global uint2 *meta, float isect_cost)
+                      global uint2 *meta, float isect_cost, float area_scale)
 {
     uint i = get_global_id(0);
     if (i >= n) return;
@@ -38,7 +38,7 @@ kernel void ploc_init(global const Box *prim_boxes, global const uint *order, ui
     cl_node[i] = n - 1 + i;
     Box b = prim_boxes[order[i]];
     uint2 m;
-    leaf_node(&b, &m, i, 1u, isect_cost);
+    leaf_node(&b, &m, i, 1u, isect_cost, area_scale);
     cl_box[i] = b;
     cl_meta[i] = m;
     node_box[n - 1 + i] = b;
@@ -82,7 +82,7 @@ inline void st8ul(ulong *p, ulong8 v)
 }
 
 kernel void ploc_nearest(global const Box *cl_box, global const uint *state, uint force,
-                         global uint *nn)
+                         global uint *nn, float area_scale)
 {
     int c = (int)get_global_id(0);
     int m = (int)state[0];
@@ -94,6 +94,7 @@ kernel void ploc_nearest(global const Box *cl_box, global const uint *state, uin
     float lx[WIN], ly[WIN], lz[WIN], hx[WIN], hy[WIN], hz[WIN];
     for (int k = 0; k < w1 - w0; ++k) {
         Box b = cl_box[w0 + k];
+        b.lo *= area_scale; b.hi *= area_scale;   /* exact: a power of two */
         lx[k] = b.lo.x; ly[k] = b.lo.y; lz[k] = b.lo.z;
         hx[k] = b.hi.x; hy[k] = b.hi.y; hz[k] = b.hi.z;
     }
@@ -200,9 +201,10 @@ kernel void ploc_compact(global const uint *nn, global const uint *state, uint c
                          global uint *out_node, global Box *out_box, global uint2 *out_meta,
                          global uint *state_out, global Box *node_box, global uint2 *meta,
                          float trav_cost, float isect_cost, uint leaf_size,
-                         uint max_leaf_size, uint do_collapse)
+                         uint max_leaf_size, uint do_collapse, float area_scale)
 {
-    CollapseRule cm = {trav_cost, isect_cost, leaf_size, max_leaf_size, do_collapse};
+    CollapseRule cm = {trav_cost, isect_cost, leaf_size, max_leaf_size, do_collapse,
+                       area_scale};
     uint c = get_global_id(0);
     uint kept = offsets[n_chunks];               /* survivors: the sum of sums[0, n_chunks) */
     uint next = state[1];                        /* merged nodes take next - 1, next - 2, ... */
@@ -227,12 +229,12 @@ kernel void ploc_compact(global const uint *nn, global const uint *state, uint c
  * the same nearest-neighbour rule, merges and in-order compaction, sequentially and in
  * place (the write position never passes the read position), so they cost one launch
  * instead of several launches each. An iteration without a merge pairs clusters 0, 1. */
-inline ulong ploc_pair_key(global const Box *cl_box, int a, int j)   /* a < j */
+inline ulong ploc_pair_key(global const Box *cl_box, int a, int j, float s)   /* a < j */
 {
     Box b = cl_box[a], o = cl_box[j];
-    float ex = OP_MAX(b.hi.x, o.hi.x) - OP_MIN(b.lo.x, o.lo.x);
-    float ey = OP_MAX(b.hi.y, o.hi.y) - OP_MIN(b.lo.y, o.lo.y);
-    float ez = OP_MAX(b.hi.z, o.hi.z) - OP_MIN(b.lo.z, o.lo.z);
+    float ex = (OP_MAX(b.hi.x, o.hi.x) - OP_MIN(b.lo.x, o.lo.x)) * s;
+    float ey = (OP_MAX(b.hi.y, o.hi.y) - OP_MIN(b.lo.y, o.lo.y)) * s;
+    float ez = (OP_MAX(b.hi.z, o.hi.z) - OP_MIN(b.lo.z, o.lo.z)) * s;
     float d = ex * ey + ey * ez + ez * ex;
     return ((ulong)as_uint(d) << 32) | (ulong)((j - a) << 2) | ((ulong)(a & 1) << 1);
 }
@@ -241,9 +243,11 @@ kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint2 *
                         global uint *state, global uint *nn, global uint2 *raw,
                         global Box *node_box,
                         global uint2 *meta, float trav_cost, float isect_cost,
-                        uint leaf_size, uint max_leaf_size, uint do_collapse)
+                        uint leaf_size, uint max_leaf_size, uint do_collapse,
+                        float area_scale)
 {
-    CollapseRule cm = {trav_cost, isect_cost, leaf_size, max_leaf_size, do_collapse};
+    CollapseRule cm = {trav_cost, isect_cost, leaf_size, max_leaf_size, do_collapse,
+                       area_scale};
     if (get_global_id(0) != 0) return;
     int m = (int)state[0];
     uint next = state[1];
@@ -251,8 +255,8 @@ kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint2 *
         for (int i = 0; i < m; ++i) {
             ulong best = ~0ul;
             for (int t = 1; t <= RADIUS; ++t) {
-                if (i - t >= 0) { ulong k = ploc_pair_key(cl_box, i - t, i); best = OP_MIN(best, k); }
-                if (i + t < m) { ulong k = ploc_pair_key(cl_box, i, i + t) | 1ul; best = OP_MIN(best, k); }
+                if (i - t >= 0) { ulong k = ploc_pair_key(cl_box, i - t, i, area_scale); best = OP_MIN(best, k); }
+                if (i + t < m) { ulong k = ploc_pair_key(cl_box, i, i + t, area_scale) | 1ul; best = OP_MIN(best, k); }
             }
             int t = (int)((best >> 2) & 0x3FFFFFFFul);
             nn[i] = (uint)((best & 1ul) ? i + t : i - t);

@@ -21,7 +21,7 @@ inline int better(float cost, uint imbalance, float best, uint best_imbalance)
 kernel void sweep_axis(uint nf, global const uint *f_begin, global const uint *f_end,
                        global const uint *order, uint n, global const Box *boxes,
                        uint leaf_size, global float *suffix_area, global float *best_cost,
-                       global uint *best_pos, global float *node_area)
+                       global uint *best_pos, global float *node_area, float area_scale)
 {
     uint g = get_global_id(0);
     if (g >= 3 * nf) return;
@@ -35,15 +35,15 @@ kernel void sweep_axis(uint nf, global const uint *f_begin, global const uint *f
         Box acc = box_empty();
         for (uint p = e - 1; p > b; --p) {
             acc = box_union(acc, boxes[list[p]]);
-            suf[p] = box_area(acc.lo, acc.hi);
+            suf[p] = scaled_area(acc.lo, acc.hi, area_scale);
         }
         acc = box_union(acc, boxes[list[b]]);
-        if (a == 0) node_area[i] = box_area(acc.lo, acc.hi);
+        if (a == 0) node_area[i] = scaled_area(acc.lo, acc.hi, area_scale);
         Box left = box_empty();
         uint best_imb = 0xFFFFFFFFu;
         for (uint p = b + 1; p < e; ++p) {
             left = box_union(left, boxes[list[p - 1]]);
-            float c = box_area(left.lo, left.hi) * (float)(p - b) + suf[p] * (float)(e - p);
+            float c = scaled_area(left.lo, left.hi, area_scale) * (float)(p - b) + suf[p] * (float)(e - p);
             uint imb = 2 * p > b + e ? 2 * p - (b + e) : (b + e) - 2 * p;
             if (better(c, imb, best, best_imb)) { best = c; best_imb = imb; pos = p; }
         }

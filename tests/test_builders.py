@@ -107,3 +107,22 @@ def test_too_many_faces_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(bvhcl.bvh, "MAX_FACES", 100)
     with pytest.raises(ValueError, match="mesh: 320 faces; bvhcl builds at most 99"):
         bvhcl.build(scenes.icosphere(2))
+
+
+@pytest.mark.parametrize("method", bvhcl.methods())
+@pytest.mark.parametrize("exponent", [-100, -66, 66, 100])
+def test_trees_do_not_depend_on_the_scene_scale(method, exponent):
+    """Builders compare areas in units scaled by a power of two (geometry.area_scale):
+    a mesh scaled by 2^k (exact in float32) gets the same tree, its boxes scaled by 2^k.
+    Unscaled, float32 areas overflowed near 1e19 units and vanished near 1e-19 (sweep
+    SAH's tree of icosphere(4) at 1e20: SAH 741 against 33)."""
+    mesh = scenes.icosphere(4)
+    unit = bvhcl.build(mesh, method=method)
+    scaled_mesh = bvhcl.Mesh(np.ldexp(mesh.vertices.astype(np.float32), exponent), mesh.faces)
+    scaled = bvhcl.build(scaled_mesh, method=method)
+    scaled.validate()
+    assert np.array_equal(scaled.prim_ids, unit.prim_ids)
+    for field in ("first", "count"):
+        assert np.array_equal(scaled.nodes[field], unit.nodes[field]), field
+    assert np.array_equal(scaled.nodes["lo"], np.ldexp(unit.nodes["lo"], exponent))
+    assert scaled.stats()["sah"] == pytest.approx(unit.stats()["sah"], rel=1e-6)

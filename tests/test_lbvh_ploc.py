@@ -250,7 +250,7 @@ def test_apetrei_walk_equals_karras_and_finalize(bits, case, monkeypatch):
     boxes = np.zeros((n, 2, 4), np.float32)
     boxes[:, 0, :3] = rng.random((n, 3), np.float32)
     boxes[:, 1, :3] = boxes[:, 0, :3] + rng.random((n, 3), np.float32) * 0.1
-    rule = (1.0, 1.0, 1, 8, True)              # traversal, intersection cost, leaf sizes
+    rule = (1.0, 1.0, 1, 8, True, 1.0)         # costs, leaf sizes, collapse, area scale
     dev = bvhcl.get_device()
     n_raw = 2 * n - 1
     for std in handoff_paths(dev, monkeypatch):
@@ -296,7 +296,7 @@ def test_builder_bottom_up_equals_finalize(method, scene, monkeypatch):
         box, meta = dev.handoff_buffer(32 * n_raw), dev.handoff_buffer(8 * n_raw)
         dev.run(fin["raw_parents"], n_raw, tree.raw, n_raw, parent)
         dev.run(fin["raw_bottom_up"], n_raw, tree.raw, n_raw, tree.prim_order, geom.boxes, 0,
-                parent, dev.zeros(4 * n_raw), box, meta, *collapse_rule(policy, cost, True))
+                parent, dev.zeros(4 * n_raw), box, meta, *collapse_rule(policy, cost, True, geom.area_scale))
         for name, want, got in (("node_box", box, tree.bottom_up.box),
                                 ("meta", meta, tree.bottom_up.meta)):
             w = dev.read(want, np.uint32, (8 if name == "node_box" else 2) * n_raw)

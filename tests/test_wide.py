@@ -275,8 +275,8 @@ def test_collapse_sah_does_not_depend_on_the_scene_scale(scale):
         want = bvh.collapse(w).stats()["sah"]
         got = scaled.collapse(w)
         got.validate()
-        # the scaled binary tree may differ (the builders' own float32 costs), so compare
-        # each collapse with its own binary tree's greedy collapse and its SAH
+        # the scaled binary tree may differ (scaling by 1e20 rounds the vertices), so
+        # compare each collapse with its own binary tree's greedy collapse and its SAH
         assert got.stats()["sah"] <= scaled.collapse(w, method="greedy").stats()["sah"] * (1 + 1e-6)
         if scaled.stats()["sah"] == pytest.approx(bvh.stats()["sah"], rel=1e-4):
             assert got.stats()["sah"] == pytest.approx(want, rel=1e-4)

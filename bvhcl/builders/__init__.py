@@ -38,10 +38,11 @@ class BottomUp:
         self.meta = dev.handoff_buffer(8 * n_raw)
 
 
-def collapse_rule(policy, cost, sah_collapse: bool) -> tuple:
-    """kernels/bottom_up.h CollapseRule's fields, as kernel arguments."""
+def collapse_rule(policy, cost, sah_collapse: bool, area_scale: float) -> tuple:
+    """kernels/bottom_up.h CollapseRule's fields, as kernel arguments (area_scale:
+    the Geometry's, see bvhcl.geometry.area_scale)."""
     return (float(cost.traversal_cost), float(cost.intersection_cost), policy.leaf_size,
-            policy.max_leaf_size, bool(sah_collapse))
+            policy.max_leaf_size, bool(sah_collapse), float(area_scale))
 
 
 @dataclass(frozen=True)

@@ -127,7 +127,7 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
                 rec[par], part_bins, part_cnt, local=1, timer=timer, stage="bin")
         dev.run(ks["split_large"], nf, nf, fn, fb, fe, f_cb[0], ff, tasks[2], part_bins, part_cnt,
                 ct, ci, depth >= DEPTH_GUARD, next_node, raw, s_axis, s_bin, tasks[3], tasks[4],
-                ch[0], ch[1], ch[2], local=1, timer=timer, stage="bin")
+                ch[0], ch[1], ch[2], float(geom.area_scale), local=1, timer=timer, stage="bin")
         dev.run(ks["partition_tasks"], ntask, ntask, tasks[0], tasks[1], tasks[2], f_cb[0], s_axis,
                 s_bin, tasks[3], tasks[4], rec[par], rec[1 - par], t_cb,
                 local=1, timer=timer, stage="partition")
@@ -154,7 +154,7 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
     n_desc = dev.empty(4 * n_small)
     dev.run(ks["build_small"], n_small, n_small, *sm.bufs[:3], sm.cb, sm.bufs[3], rec[0], rec[1],
             prim_order, policy.leaf_size, policy.max_leaf_size, ct, ci, DEPTH_GUARD, root_box,
-            EXACT_AREA, float(EXACT_DENSITY / n), n_desc,
+            EXACT_AREA, float(EXACT_DENSITY / n), float(geom.area_scale), n_desc,
             local=1, timer=timer, stage="small")
     desc_first = dev.empty(4 * n_small)
     n_raw = next_node + exclusive_scan(dev, n_desc, n_small, out=desc_first, timer=timer,

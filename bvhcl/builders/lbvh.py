@@ -42,6 +42,6 @@ def build_lbvh(geom, policy, cost, timer, morton_bits=30):
     raw, bu = dev.empty(8 * n_raw), BottomUp(dev, n_raw)
     ends, visits = dev.handoff_buffer(8 * n), dev.zeros(4 * n)
     dev.run(ks["lbvh_apetrei"], n, codes, n, boxes, ends, visits, raw, bu.box, bu.meta,
-            *collapse_rule(policy, cost, True), timer=timer, stage="hierarchy")
+            *collapse_rule(policy, cost, True, geom.area_scale), timer=timer, stage="hierarchy")
     return RawTree(raw, n_raw, order, sah_collapse=True, bottom_up=bu,
                    stages=("bounds", "morton", "sort", "hierarchy", "finalize"))

@@ -57,9 +57,10 @@ def build_ploc(geom, policy, cost, timer, radius=8, morton_bits=30):
     nn = dev.empty(4 * n)
     sums, total = dev.empty(4 * 2 * COMPACT_CHUNKS_MAX), dev.empty(4)
     bu = BottomUp(dev, 2 * n - 1)
-    rule = collapse_rule(policy, cost, True)
+    rule = collapse_rule(policy, cost, True, geom.area_scale)
     dev.run(ks["ploc_init"], n, geom.boxes, order, n, raw, node[0], box[0], meta[0], state[0],
-            bu.box, bu.meta, float(cost.intersection_cost), timer=timer, stage="ploc")
+            bu.box, bu.meta, float(cost.intersection_cost), float(geom.area_scale), timer=timer,
+            stage="ploc")
     m, force = n, False
     while m > TAIL:
         cap = m                      # a bound on the live count for this batch
@@ -67,7 +68,8 @@ def build_ploc(geom, policy, cost, timer, radius=8, morton_bits=30):
         n_chunks = -(-cap // chunk)
         for _ in range(SYNC_EVERY):
             dev.run(ks["ploc_nearest"], (cap + NN_CHUNK - 1) // NN_CHUNK, box[0],
-                    state[0], force, nn, local=16, timer=timer, stage="ploc")
+                    state[0], force, nn, float(geom.area_scale), local=16, timer=timer,
+                    stage="ploc")
             force = False
             dev.run(ks["ploc_count"], n_chunks, nn, state[0], chunk, n_chunks, sums,
                     timer=timer, stage="ploc")

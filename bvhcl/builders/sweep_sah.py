@@ -29,7 +29,7 @@ def build_sweep_sah(geom, policy, cost, timer):
         nf = level.nf
         dev.run(ks["sweep_axis"], 3 * nf, nf, level.f_begin, level.f_end, level.order, n,
                 geom.boxes, policy.leaf_size, suffix_area, best_cost, best_pos, node_area,
-                local=16, timer=timer, stage="sweep")
+                float(geom.area_scale), local=16, timer=timer, stage="sweep")
         dev.run(ks["sweep_choose"], nf, nf, level.f_begin, level.f_end, level.order, n,
                 geom.centroids, best_cost, best_pos, node_area, policy.leaf_size,
                 policy.max_leaf_size, float(cost.traversal_cost), float(cost.intersection_cost),
