@@ -38,8 +38,8 @@ def _make_rays(mesh, kind, n):
     return rays.random_rays(mesh, n, seed=0)
 
 
-def _time_trace(fn, o, d, runs=3):
-    fn(o[:64], d[:64])
+def _time_trace(fn, o, d, runs=5):
+    fn(o, d)           # full size: the first few full-size traces of a process run slow
     times = []
     for _ in range(runs):
         t0 = time.perf_counter()
@@ -129,7 +129,7 @@ def cmd_demo(args):
         print(f"{method:12s} {wall * 1e3:9.1f} {st['sah']:7.2f} {st['depth_max']:5d} "
               f"{len(cam[0]) / t_c / 1e6:9.2f} {len(rnd[0]) / t_r / 1e6:9.2f} "
               f"{len(cam[0]) / t_wc / 1e6:9.2f} {len(rnd[0]) / t_wr / 1e6:9.2f} {mism:9d}")
-    print(f"(build: median of 3 after a warm-up, compile excluded; device "
+    print(f"(build: median of 3 after a warm-up, compile excluded; traces: median of 5; device "
           f"{bvh._device.name}; {time.perf_counter() - t0:.1f} s total)")
     return 0 if bad == 0 else 1
 
