@@ -50,19 +50,29 @@ def upload(dev: Device, mesh: Mesh, timer: Timer) -> Geometry:
     return Geometry(dev, n, vbuf, fbuf, boxes, centroids, area_scale(mesh.vertices))
 
 
+AREA_TOP = 40   # area_scale puts the largest coordinate at 2^40 (areas up to ~2^82)
+
+
 def area_scale(vertices) -> float:
-    """The power of two s with s * max|coordinate| in [1, 2): builders compare surface
-    areas in units scaled by s (kernels/bvh.h scaled_area), which keeps them finite and
-    normal from ~1e-30 to ~1e30 units where float32 areas of scene-sized boxes overflow
-    near 1e19 and vanish near 1e-19; a power of two scales every area by the same exact
-    factor, so trees at ordinary scales are bit-identical to unscaled ones."""
+    """The power of two s with s * max|coordinate| in [2^40, 2^41): builders compare
+    surface areas in units scaled by s (kernels/bvh.h scaled_area). Unscaled, float32
+    areas of scene-sized boxes overflow near 1e19 units and vanish near 1e-19; scaled,
+    areas stay normal for extents from 2^41 down to ~2^-63, i.e. for anything larger than
+    ~1e-31 of the largest coordinate, and costs (area x count, up to 2^30 primitives)
+    stay below 2^113. A power of two scales every area by the same exact factor, so trees
+    at ordinary scales are bit-identical to unscaled ones. NaN/Inf coordinates (allowed
+    in vertices no face uses) are ignored; a finite unused vertex counts, so one more
+    than ~1e31 times farther out than the geometry is large would underflow its areas."""
     if len(vertices) == 0:
         return 1.0
     big = max(abs(float(vertices.max())), abs(float(vertices.min())))
+    if not math.isfinite(big):
+        finite = np.abs(vertices[np.isfinite(vertices)])
+        big = float(finite.max()) if finite.size else 0.0
     if not big > 0.0:
         return 1.0
     _, e = math.frexp(big)                    # big = f * 2^e, f in [0.5, 1)
-    return math.ldexp(1.0, -max(-125, min(125, e - 1)))
+    return math.ldexp(1.0, max(-125, min(125, AREA_TOP + 1 - e)))
 
 
 def reduce_bounds(dev: Device, buf, n: int, timer: Timer, points: bool = False):

@@ -95,10 +95,11 @@ inline float box_area(float4 lo, float4 hi)
 /* box_area of the box scaled by s (the build's power-of-two area scale, bvhcl.geometry
  * area_scale): builders compare areas of scene-sized boxes, which overflow float32 near
  * 1e19 units and vanish near 1e-19; scaled by a power of two the comparisons are
- * exactly those of box_area wherever box_area is finite and normal. */
+ * exactly those of box_area wherever box_area is finite and normal. Corners scaled
+ * before the subtraction: an extent can overflow where the scaled corners do not. */
 inline float scaled_area(float4 lo, float4 hi, float s)
 {
-    return box_area((float4)(0.0f), (hi - lo) * s);
+    return box_area(lo * s, hi * s);
 }
 
 inline Box box_empty(void)

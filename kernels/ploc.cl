@@ -232,9 +232,10 @@ kernel void ploc_compact(global const uint *nn, global const uint *state, uint c
 inline ulong ploc_pair_key(global const Box *cl_box, int a, int j, float s)   /* a < j */
 {
     Box b = cl_box[a], o = cl_box[j];
-    float ex = (OP_MAX(b.hi.x, o.hi.x) - OP_MIN(b.lo.x, o.lo.x)) * s;
-    float ey = (OP_MAX(b.hi.y, o.hi.y) - OP_MIN(b.lo.y, o.lo.y)) * s;
-    float ez = (OP_MAX(b.hi.z, o.hi.z) - OP_MIN(b.lo.z, o.lo.z)) * s;
+    b.lo *= s; b.hi *= s; o.lo *= s; o.hi *= s;   /* as ploc_nearest: corners scaled first */
+    float ex = OP_MAX(b.hi.x, o.hi.x) - OP_MIN(b.lo.x, o.lo.x);
+    float ey = OP_MAX(b.hi.y, o.hi.y) - OP_MIN(b.lo.y, o.lo.y);
+    float ez = OP_MAX(b.hi.z, o.hi.z) - OP_MIN(b.lo.z, o.lo.z);
     float d = ex * ey + ey * ez + ez * ex;
     return ((ulong)as_uint(d) << 32) | (ulong)((j - a) << 2) | ((ulong)(a & 1) << 1);
 }

@@ -110,7 +110,7 @@ def test_too_many_faces_is_a_clear_error(monkeypatch):
 
 
 @pytest.mark.parametrize("method", bvhcl.methods())
-@pytest.mark.parametrize("exponent", [-100, -66, 66, 100])
+@pytest.mark.parametrize("exponent", [-100, -66, 66, 100, 127])
 def test_trees_do_not_depend_on_the_scene_scale(method, exponent):
     """Builders compare areas in units scaled by a power of two (geometry.area_scale):
     a mesh scaled by 2^k (exact in float32) gets the same tree, its boxes scaled by 2^k.
@@ -126,3 +126,19 @@ def test_trees_do_not_depend_on_the_scene_scale(method, exponent):
         assert np.array_equal(scaled.nodes[field], unit.nodes[field]), field
     assert np.array_equal(scaled.nodes["lo"], np.ldexp(unit.nodes["lo"], exponent))
     assert scaled.stats()["sah"] == pytest.approx(unit.stats()["sah"], rel=1e-6)
+
+
+@pytest.mark.parametrize("method", bvhcl.methods())
+@pytest.mark.parametrize("stray", [1e25, np.nan, np.inf])
+def test_an_unused_far_vertex_does_not_change_the_tree(method, stray):
+    """area_scale reads every vertex: NaN/Inf ones (allowed where no face uses them) are
+    skipped, and a finite one far out only shifts the scale within its headroom (2^40
+    above the largest coordinate's own 2^0..2^41 range: areas stay normal down to
+    ~1e-31 of it)."""
+    mesh = scenes.icosphere(4)
+    base = bvhcl.build(mesh, method=method)
+    v = np.vstack([mesh.vertices.astype(np.float64), [[stray, 0.0, 0.0]]])
+    with_stray = bvhcl.build(bvhcl.Mesh(v, mesh.faces), method=method)
+    assert np.array_equal(with_stray.prim_ids, base.prim_ids)
+    assert np.array_equal(with_stray.nodes["count"], base.nodes["count"])
+    assert with_stray.stats()["sah"] == pytest.approx(base.stats()["sah"], rel=1e-9)
