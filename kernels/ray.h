@@ -146,6 +146,23 @@ inline float refine_t(global const float *tri8, uint k, float3 o, float3 d, floa
 }
 #endif
 
+/* Both traversals' closest hit t after the loop: refine_t's where it applies (fp64,
+ * closest hit), the loop's otherwise. Ray i is reloaded here: kept live through the
+ * traversal loop, it cost registers. */
+inline float final_t(global const float *tri8, int best_k, float best,
+                     global const float *origins, global const float *directions, uint i,
+                     global const float *tmin_arr, global const float *tmax_arr,
+                     float tmin_s, float tmax_s)
+{
+#if defined(HAVE_FP64) && !defined(ANY_HIT)
+    if (best_k >= 0)
+        return refine_t(tri8, (uint)best_k, load_point(origins, i).xyz,
+                        load_point(directions, i).xyz, tmin_arr ? tmin_arr[i] : tmin_s,
+                        tmax_arr ? tmax_arr[i] : tmax_s, best);
+#endif
+    return best;
+}
+
 /* Ray i's result as both traversals return it, in four planes of n_rays values each
  * (t, prim as int bits, u, v), so the host reads all results with one command and hands
  * the planes out as they are (interleaved per ray, splitting them cost the host ~0.6 ms

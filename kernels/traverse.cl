@@ -113,12 +113,8 @@ kernel void trace(global const float4 *nodes4, uint n_nodes, global const float8
         }
         if (active) fc = (uint2)(as_uint(nodes4[2 * node].w), as_uint(nodes4[2 * node + 1].w));
     }
-#if defined(HAVE_FP64) && !defined(ANY_HIT)
-    if (best_k >= 0)     /* the ray reloaded: live through the loop it cost registers */
-        best = refine_t((global const float *)tri8, (uint)best_k, load_point(origins, i).xyz,
-                        load_point(directions, i).xyz, tmin_arr ? tmin_arr[i] : tmin_s,
-                        tmax_arr ? tmax_arr[i] : tmax_s, best);
-#endif
+    best = final_t((global const float *)tri8, best_k, best, origins, directions, i, tmin_arr,
+                   tmax_arr, tmin_s, tmax_s);
     store_result(out, out_steps, i, n_rays, best_k, best, prim_ids, overflow, bad_ray, bu, bv,
                  steps_nodes, steps_tris);
 }

@@ -195,12 +195,8 @@ kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const f
             if (stack_t[sp] <= best) { node = stack_node[sp]; active = true; break; }
         }
     }
-#if defined(HAVE_FP64) && !defined(ANY_HIT)
-    if (best_k >= 0)     /* the ray reloaded: live through the loop it cost registers */
-        best = refine_t((global const float *)tri8, (uint)best_k, load_point(origins, i).xyz,
-                        load_point(directions, i).xyz, tmin_arr ? tmin_arr[i] : tmin_s,
-                        tmax_arr ? tmax_arr[i] : tmax_s, best);
-#endif
+    best = final_t((global const float *)tri8, best_k, best, origins, directions, i, tmin_arr,
+                   tmax_arr, tmin_s, tmax_s);
     store_result(out, out_steps, i, n_rays, best_k, best, prim_ids, overflow, bad_ray, bu, bv,
                  steps_nodes, steps_tris);
 }
