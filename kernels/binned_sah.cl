@@ -335,7 +335,7 @@ inline uint exact_split(global const Box *boxes, uint m, float4 s, float area_sc
     return axis;
 }
 
-
+/* budget: exact-split work left to this node's subtree (primitives, see build_small) */
 typedef struct { uint slot, begin, end, depth, budget; float4 clo, chi; } Entry;
 
 kernel void build_small(uint ns, global const uint *sm_node, global const uint *sm_begin,
@@ -363,8 +363,9 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
     stack[sp].clo = rcb.lo; stack[sp].chi = rcb.hi; ++sp;
     Box bins[3 * BINS];
     uint cnt[3 * BINS];
-    /* a root area that overflows or vanishes (scene scale), or exact_frac 0: no exact
-     * splits (parent_area >= INFINITY can hold, so the budget is what turns them off) */
+    /* a root area of 0 (a point-like scene) or inf (beyond area_scale's headroom), or
+     * exact_frac 0: no exact splits (a zero budget turns them off: parent_area can be
+     * >= an infinite threshold) */
     float root_area = scaled_area(root->lo, root->hi, area_scale);
     float exact_area = exact_frac * root_area;
     float per_prim = exact_density * root_area;   /* exact_density = beta / n */
