@@ -23,16 +23,16 @@ Two phases:
   boundary between sorted centroids, as sweep_sah): few primitives over a large area
   is where one split decides much of the tree's cost, and where the exact one is
   cheap. (Without the density rule engine_2cylinder's many long parts qualified: its
-  small phase took 1.5x for 0.1% SAH.) Top-down SAH is
-  greedy, so a split a little worse there can cost far more below it: on cad_adis16480
-  one 253-primitive node at depth 2 with 99% of the root's area, binned 0.5% worse
-  than its exact split, left the tree 3.8% worse than sweep_sah's. SMALL_MIN >=
-  EXACT_MAX puts every such node in the small phase. An exact split costs ~5x binning
-  per primitive, so each subtree has a budget of EXACT_BUDGET times its primitives,
-  handed down to the children by their sizes (about the top three levels where nodes
-  qualify): where every node does (triangles spanning the scene) the small phase then
-  takes 1.6x instead of 3x. Costs that overflow float32 (scenes near 1e19 units)
-  keep the binned choice.
+  small phase took 1.5x for 0.1% SAH.) Top-down SAH is greedy, so a split a little
+  worse there can cost far more below it: on cad_adis16480 one 253-primitive node at
+  depth 2 with 99% of the root's area, binned 0.5% worse than its exact split, left
+  the tree 3.8% worse than sweep_sah's. SMALL_MIN >= EXACT_MAX puts every such node in
+  the small phase. An exact split costs ~5x binning per primitive, so each subtree has
+  a budget of EXACT_BUDGET times its primitives, handed down to the children by their
+  sizes (about the top three levels where nodes qualify): where every node does
+  (triangles spanning the scene) the small phase then takes 1.6x instead of 3x. Exact
+  costs that are not finite (not reached within geometry.area_scale's headroom) keep
+  the binned choice.
 
 Primitive records (box with the id in lo.w) move with every partition, so all passes
 stream through contiguous memory. Stage timings: setup (records, task lists), bin
