@@ -76,14 +76,21 @@ def test_sweep_not_worse_than_binned(scene):
     assert sweep < midpoint, (sweep, midpoint)
 
 
-def test_real_mesh_quality():
-    path = real_mesh_path("stanford_bunny")
+@pytest.mark.parametrize("name", ["stanford_bunny", "cad_adis16480"])
+def test_real_mesh_quality(name):
+    # the targets: 32 bins within 2% of the sweep, 8 bins within 5%.
+    # cad_adis16480: the mesh where one large-area node decided 3.8% of the tree's cost
+    # before the exact split (binned_sah.py); there binned beats the greedy sweep
+    path = real_mesh_path(name)
     if path is None:
-        pytest.skip("stanford_bunny not in the shared meshes")
+        pytest.skip(f"{name} not in the shared meshes")
     mesh = bvhcl.Mesh.load(path)
     sweep = bvhcl.build(mesh, method="sweep_sah").stats()["sah"]
     binned = bvhcl.build(mesh, method="binned_sah").stats()["sah"]
-    assert sweep <= binned * 1.01 and binned <= sweep * 1.02, (sweep, binned)
+    assert binned <= sweep * 1.02, (sweep, binned)
+    assert bvhcl.build(mesh, method="binned_sah", bins=8).stats()["sah"] <= sweep * 1.05
+    if name == "stanford_bunny":
+        assert sweep <= binned * 1.01, (sweep, binned)
 
 
 @pytest.mark.parametrize("bins", [4, 32])
@@ -136,17 +143,6 @@ def test_exact_split_budget_bounds_the_work(monkeypatch):
     monkeypatch.setattr(binned_sah, "EXACT_AREA", 0.0)
     assert sah[0] == bvhcl.build(mesh, method="binned_sah").stats()["sah"]   # 0: none
     assert sah[0] > sah[1 << 16] * 1.001
-
-
-def test_cad_quality_targets():
-    # the mesh where one large-area node decided 3.8% of the tree's cost (binned_sah.py)
-    path = real_mesh_path("cad_adis16480")
-    if path is None:
-        pytest.skip("cad_adis16480 not in the shared meshes")
-    mesh = bvhcl.Mesh.load(path)
-    sweep = bvhcl.build(mesh, method="sweep_sah").stats()["sah"]
-    assert bvhcl.build(mesh, method="binned_sah").stats()["sah"] <= sweep * 1.02
-    assert bvhcl.build(mesh, method="binned_sah", bins=8).stats()["sah"] <= sweep * 1.05
 
 
 @pytest.mark.parametrize("bad", [0, 1, binned_sah.MAX_BINS + 1, 2.5, "32", True, None])
