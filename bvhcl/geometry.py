@@ -33,7 +33,7 @@ class Geometry:
     faces: object
     boxes: object
     centroids: object
-    area_scale: float = 1.0   # power of two: scaled_area's s (kernels/bvh.h, area_scale())
+    area_scale: float         # power of two: scaled_area's s (kernels/bvh.h, area_scale())
 
 
 def upload(dev: Device, mesh: Mesh, timer: Timer) -> Geometry:
