@@ -56,6 +56,61 @@ def deform(mesh):
     return (v * [1.3, 0.8, 1.0] + 0.05 * np.sin(6 * v[:, [1, 2, 0]])).astype(np.float32)
 
 
+# The refit's memory floor: one work-item per 8-triangle block reads that block's faces
+# and a proportional share of the vertices, and writes the block's 288 bytes of
+# triangles and its share of the nodes, all in order. The same bytes a full refit moves,
+# with none of its random access or arithmetic: no refit can be faster on the device.
+STREAM_SRC = r"""
+#ifdef NONTEMPORAL
+#define STORE(v, p) __builtin_nontemporal_store((v), (p))
+#else
+#define STORE(v, p) (*(p) = (v))
+#endif
+kernel void stream(global const uint *faces, global const float *verts, uint F, uint V,
+                   uint n_nodes, global float8 *tri8, global float8 *nodes)
+{
+    uint b = get_global_id(0), nb = (F + 7) / 8;
+    if (b >= nb) return;
+    float8 acc = (float8)(0.0f);
+    for (uint j = 0; j < 24; ++j) acc.s0 += as_float(faces[min(24 * b + j, 3 * F - 1)]);
+    uint v0 = (uint)(((ulong)b * V) / nb), v1 = (uint)(((ulong)(b + 1) * V) / nb);
+    for (uint j = 3 * v0; j < 3 * v1; ++j) acc.s1 += verts[j];
+    for (uint q = 0; q < 9; ++q) STORE(acc + (float)q, tri8 + 9 * b + q);
+    uint n0 = (uint)(((ulong)b * n_nodes) / nb), n1 = (uint)(((ulong)(b + 1) * n_nodes) / nb);
+    for (uint k = n0; k < n1; ++k) STORE(acc, nodes + k);
+}
+"""
+
+
+def memory_floor(bvh, vertices, reps=9):
+    """Device seconds (median) of STREAM_SRC on bvh's device for bvh's sizes, plain and
+    with non-temporal stores (None where the compiler lacks them), and the bytes."""
+    import pyopencl as cl
+    from bvhcl.device import Timer
+    from bvhcl.geometry import tri8_bytes
+    dev, _ = bvh._device_buffers()
+    F, V, n = bvh.mesh.n_faces, len(vertices), bvh.n_nodes
+    faces = dev.to_device(np.ascontiguousarray(bvh.mesh.faces, np.uint32))
+    verts = dev.to_device(np.ascontiguousarray(vertices, np.float32))
+    tri8, nodes = dev.empty(tri8_bytes(F)), dev.empty(32 * n)
+    out = {}
+    for name, opts in (("plain", []), ("nontemporal", ["-DNONTEMPORAL"])):
+        try:
+            k = cl.Program(dev.context, STREAM_SRC).build(options=opts).stream
+        except cl.Error:
+            out[name] = None
+            continue
+        ts = []
+        for _ in range(reps + 1):
+            timer = Timer()
+            dev.run(k, (F + 7) // 8, faces, verts, F, V, n, tri8, nodes, timer=timer, stage="s")
+            ts.append(timer.seconds()["s"])
+        out[name] = statistics.median(ts[1:])
+    out["written"] = tri8_bytes(F) + 32 * n
+    out["read"] = 12 * F + 12 * V
+    return out
+
+
 def part_refit_vs_rebuild(quick):
     sub = 7 if quick else 8
     mesh = scenes.icosphere(sub)
@@ -95,6 +150,9 @@ def part_refit_vs_rebuild(quick):
         t_empty = timed(lambda: bvh.refit(v_scat, changed=[]), 50)
         bvh.validate()                      # the partial refits left a valid tree
         rows.append((method, t_build, t_refit, dev_s, t_part, t_empty, dev_build, t_scat))
+        if method == "lbvh":
+            floor = memory_floor(bvh, v)
+            floor.update(rebuild=t_build, refit_device=dev_s)
         print(f"  {method:11s} build {t_build*1e3:8.1f} ms  refit {t_refit*1e3:6.1f} ms "
               f"({t_refit/t_build:.3f})  partial {t_part*1e3:6.1f} / {t_scat*1e3:6.1f} ms  empty {t_empty*1e6:5.1f} us",
               flush=True)
@@ -118,10 +176,22 @@ def part_refit_vs_rebuild(quick):
     if lb:
         ratio = lb[0][2] / lb[0][1]
         verdict = (f"\nTarget refit <= 1/10 of an LBVH rebuild: refit/rebuild = {ratio:.3f} "
-                   f"({'met' if ratio <= 0.1 else 'NOT met'}).\n")
+                   f"({'met' if ratio <= 0.1 else 'NOT met'}).\n" + floor_note(floor))
     else:
         verdict = "\nlbvh is not registered: no LBVH target check.\n"
     return head + body + verdict
+
+
+def floor_note(f):
+    nt = f["nontemporal"]
+    nt_s = (f"{nt*1e3:.1f} ms with non-temporal stores ({nt / f['rebuild']:.3f} of the "
+            f"rebuild)" if nt is not None else "non-temporal stores not available here")
+    return (f"\nMemory floor (`memory_floor`): a kernel that only streams the bytes a full "
+            f"refit moves ({f['written']/1e6:.1f} MB written: leaf-ordered triangles and "
+            f"nodes; {f['read']/1e6:.1f} MB read: faces and vertices), in order, takes "
+            f"{f['plain']*1e3:.1f} ms on the device ({f['plain'] / f['rebuild']:.3f} of the "
+            f"LBVH rebuild's wall time), {nt_s}; the LBVH refit's kernels took "
+            f"{f['refit_device']*1e3:.1f} ms ({f['refit_device'] / f['plain']:.2f}x the floor).\n")
 
 
 def part_animations(quick, method):
