@@ -59,6 +59,22 @@ inline uint bin_of(float c, float lo, float scale, uint nbins)
     return (uint)(k < 0 ? 0 : (k > (int)nbins - 1 ? (int)nbins - 1 : k));
 }
 
+/* The task of work-item g in a launch of a power-of-two size: g with its bits reversed.
+ * The per-level launches are sized for a level's capacity and its tasks take the first
+ * indices; PoCL hands each thread a contiguous share of a launch's work-groups, so with
+ * the plain mapping the first thread would get all of them (binning 2x slower on two
+ * cores). Reversed, every contiguous power-of-two share gets every share-th task. */
+inline uint spread_index(uint g, uint size)
+{
+    uint r = g;
+    r = ((r >> 1) & 0x55555555u) | ((r & 0x55555555u) << 1);
+    r = ((r >> 2) & 0x33333333u) | ((r & 0x33333333u) << 2);
+    r = ((r >> 4) & 0x0F0F0F0Fu) | ((r & 0x0F0F0F0Fu) << 4);
+    r = ((r >> 8) & 0x00FF00FFu) | ((r & 0x00FF00FFu) << 8);
+    r = (r >> 16) | (r << 16);
+    return size > 1u ? r >> (32u - (31u - clz(size))) : 0u;
+}
+
 /* Cheaper, or as cheap and more balanced (equal costs then split near the median). */
 inline int better(float cost, uint imbalance, float best, uint best_imbalance)
 {
@@ -67,12 +83,12 @@ inline int better(float cost, uint imbalance, float best, uint best_imbalance)
 
 /* ---------------------------------------------------------------- large-node phase */
 
-kernel void bin_tasks(uint ntask, global const uint *t_node, global const uint *t_begin,
+kernel void bin_tasks(global const uint *n_tasks, global const uint *t_node, global const uint *t_begin,
                       global const uint *t_end, global const Box *f_cb,
                       global const Box *boxes, global Box *part_bins, global uint *part_cnt)
 {
-    uint t = get_global_id(0);
-    if (t >= ntask) return;
+    uint t = spread_index(get_global_id(0), get_global_size(0));
+    if (t >= *n_tasks) return;
     Box cb = f_cb[t_node[t]];
     float4 s = axis_scale(cb, BINS);
     Box bins[3 * BINS];
@@ -98,19 +114,23 @@ kernel void bin_tasks(uint ntask, global const uint *t_node, global const uint *
 
 /* One work-item per large node: merge task bins, choose the split (nodes here are
  * larger than max_leaf_size, so they always split), write the raw node, both children
- * (raw slots next_base + 2i, +1) and each task's partition offsets. */
-kernel void split_large(uint nf, global const uint *f_node, global const uint *f_begin,
+ * (raw slots *next_node + 2i, +1) and each task's partition offsets. The per-level
+ * kernels are launched over the level's capacity and read its counts (n_level, n_tasks)
+ * from device memory, so the host never waits for a level to learn the next one's size
+ * (binned_sah.py). */
+kernel void split_large(global const uint *n_level, global const uint *f_node,
+                        global const uint *f_begin,
                         global const uint *f_end, global const Box *f_cb,
                         global const uint *f_task_first, global const uint *t_end,
                         global const Box *part_bins, global const uint *part_cnt,
                         float trav_cost, float isect_cost, uint force_median,
-                        uint next_base, global uint2 *raw, global uint *s_axis,
+                        global const uint *next_node, global uint2 *raw, global uint *s_axis,
                         global uint *s_bin, global uint *t_loff, global uint *t_roff,
                         global uint *ch_node, global uint *ch_begin, global uint *ch_end,
                         float area_scale)
 {
-    uint i = get_global_id(0);
-    if (i >= nf) return;
+    uint i = spread_index(get_global_id(0), get_global_size(0));
+    if (i >= *n_level) return;
     uint b = f_begin[i], e = f_end[i], m = e - b;
     uint t0 = f_task_first[i];
     Box cb = f_cb[i];
@@ -153,7 +173,7 @@ kernel void split_large(uint nf, global const uint *f_node, global const uint *f
     if (force_median) { axis = AXIS_MEDIAN; n_left = m / 2; }
     s_axis[i] = axis;
     s_bin[i] = split;
-    uint c = next_base + 2 * i;
+    uint c = *next_node + 2 * i;
     raw[f_node[i]] = (uint2)(c, c + 1);
     if (axis != AXIS_MEDIAN) {
         /* Stable partition offsets: the left (right) outputs of earlier tasks first. */
@@ -173,14 +193,14 @@ kernel void split_large(uint nf, global const uint *f_node, global const uint *f
     ch_node[2 * i + 1] = c + 1; ch_begin[2 * i + 1] = b + n_left; ch_end[2 * i + 1] = e;
 }
 
-kernel void partition_tasks(uint ntask, global const uint *t_node, global const uint *t_begin,
+kernel void partition_tasks(global const uint *n_tasks, global const uint *t_node, global const uint *t_begin,
                             global const uint *t_end, global const Box *f_cb,
                             global const uint *s_axis, global const uint *s_bin,
                             global const uint *t_loff, global const uint *t_roff,
                             global const Box *box_in, global Box *box_out, global Box *t_cb)
 {
-    uint t = get_global_id(0);
-    if (t >= ntask) return;
+    uint t = spread_index(get_global_id(0), get_global_size(0));
+    if (t >= *n_tasks) return;
     uint f = t_node[t];
     uint axis = s_axis[f], end = t_end[t];
     if (axis == AXIS_MEDIAN) {         /* order kept: the halves are position ranges */
@@ -208,26 +228,31 @@ kernel void partition_tasks(uint ntask, global const uint *t_node, global const 
 
 /* Children larger than the small threshold form the next level; the rest go to the
  * small list. One exclusive scan of these flags places both: a small child's slot is
- * its index minus the large children before it. */
-kernel void classify_children(uint nc, global const uint *ch_begin, global const uint *ch_end,
-                              uint small_max, global uint *large_flag)
+ * its index minus the large children before it. Launched over the level's capacity:
+ * the flags past this level's 2 * n_level children are 0, so the scan's total is the
+ * next level's node count. */
+kernel void classify_children(global const uint *n_level, global const uint *ch_begin,
+                              global const uint *ch_end, uint small_max, uint cap,
+                              global uint *large_flag)
 {
     uint j = get_global_id(0);
-    if (j < nc) large_flag[j] = ch_end[j] - ch_begin[j] > small_max;
+    if (j < cap) large_flag[j] = j < 2 * *n_level && ch_end[j] - ch_begin[j] > small_max;
 }
 
-kernel void emit_children(uint nc, global const uint *ch_node, global const uint *ch_begin,
+kernel void emit_children(global const uint *n_level, global const uint *ch_node,
+                          global const uint *ch_begin,
                           global const uint *ch_end, global const Box *p_cb,
                           global const uint *p_task_first, global const uint *s_axis,
                           global const uint *t_end, global const Box *t_cb,
-                          uint small_max, global const uint *large_slot, uint small_base,
+                          uint small_max, global const uint *large_slot,
+                          global const uint *n_small,
                           uint info, uint task_size, global uint *f_node, global uint *f_begin,
                           global uint *f_end, global Box *f_cb, global uint *f_ntask,
                           global uint *sm_node, global uint *sm_begin, global uint *sm_end,
                           global Box *sm_cb, global uint *sm_info)
 {
     uint j = get_global_id(0);
-    if (j >= nc) return;
+    if (j >= 2 * *n_level) return;
     uint b = ch_begin[j], e = ch_end[j];
     uint i = j / 2, side = j & 1u;
     Box cb = p_cb[i];               /* median split: the halves keep the parent's bounds */
@@ -244,18 +269,31 @@ kernel void emit_children(uint nc, global const uint *ch_node, global const uint
         f_node[k] = ch_node[j]; f_begin[k] = b; f_end[k] = e; f_cb[k] = cb;
         f_ntask[k] = (e - b + task_size - 1) / task_size;
     } else {
-        uint k = small_base + j - large_slot[j];
+        uint k = *n_small + j - large_slot[j];
         sm_node[k] = ch_node[j]; sm_begin[k] = b; sm_end[k] = e; sm_cb[k] = cb;
         sm_info[k] = info;
     }
 }
 
-kernel void expand_tasks(uint nf, global const uint *f_begin, global const uint *f_end,
+/* The level's counters after emit_children: the new large nodes (the flags' scan
+ * total) become the level, the other children join the small list. One work-item. */
+kernel void next_level(global uint *n_level, global const uint *n_next,
+                       global uint *n_small, global uint *next_node)
+{
+    if (get_global_id(0) != 0) return;
+    uint nc = 2 * *n_level, nl = *n_next;
+    *n_small += nc - nl;
+    *next_node += nc;
+    *n_level = nl;
+}
+
+kernel void expand_tasks(global const uint *n_level, global const uint *f_begin,
+                         global const uint *f_end,
                          global const uint *f_task_first, uint task_size, global uint *t_node,
                          global uint *t_begin, global uint *t_end)
 {
     uint i = get_global_id(0);
-    if (i >= nf) return;
+    if (i >= *n_level) return;
     uint t = f_task_first[i], e = f_end[i];
     for (uint p = f_begin[i]; p < e; p += task_size, ++t) {
         t_node[t] = i; t_begin[t] = p; t_end[t] = min(e, p + task_size);

@@ -225,19 +225,30 @@ def test_timings_report_stages():
         assert stage in bvh.timings and bvh.timings[stage] >= 0
 
 
-def test_small_list_grows(monkeypatch):
-    # the small-node list starts at a size estimate and grows by copying when a level
-    # produces more small nodes; start it at one entry to exercise every growth step
-    class Tiny(binned_sah._SmallList):
-        def __init__(self, dev, cap):
-            super().__init__(dev, 1)
-    monkeypatch.setattr(binned_sah, "_SmallList", Tiny)
+@pytest.mark.parametrize("lookahead", [0, 3])
+def test_level_lookahead(monkeypatch, lookahead):
+    # the large-node phase enqueues levels before it knows they have nodes; waiting for
+    # every level (0) or running several levels past the last (3) gives the same tree
     mesh = scenes.random_soup(20_000, seed=13)
-    bvh = bvhcl.build(mesh, method="binned_sah")
-    monkeypatch.undo()
     ref = bvhcl.build(mesh, method="binned_sah")
+    monkeypatch.setattr(binned_sah, "LOOKAHEAD", lookahead)
+    bvh = bvhcl.build(mesh, method="binned_sah")
     assert bvh.nodes.tobytes() == ref.nodes.tobytes()
+    assert bvh.prim_ids.tobytes() == ref.prim_ids.tobytes()
     check_build(bvh, mesh, n_random=500, camera=8)
+
+
+def test_many_large_levels(monkeypatch):
+    # a low small-subtree threshold and small tasks: many levels of the large-node
+    # phase, several tasks per node, and the small list filled from most of them
+    mesh = scenes.random_soup(20_000, seed=14)
+    monkeypatch.setattr(binned_sah, "SMALL_MIN", 64)
+    monkeypatch.setattr(binned_sah, "SMALL_MAX", 64)
+    monkeypatch.setattr(binned_sah, "TASK_SIZE", 512)
+    bvh = bvhcl.build(mesh, method="binned_sah")
+    bvh.validate()
+    check_build(bvh, mesh, n_random=500, camera=8)
+    assert bvh.stats()["sah"] < 1.05 * bvhcl.build(mesh, method="sweep_sah").stats()["sah"]
 
 
 OCLGRIND_SCRIPT = r'''

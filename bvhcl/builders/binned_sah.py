@@ -11,8 +11,13 @@ Two phases:
 - large nodes (more than `small_max` primitives): level by level, all nodes of a level
   in the same launches. Each node's range is cut into tasks of TASK_SIZE primitives that
   bin in parallel (many tasks share one node); one work-item per node merges them and
-  chooses; a stable partition moves the primitives. Host reads per level: the number
-  of large children and of the next level's tasks (two 4-byte reads).
+  chooses; a stable partition moves the primitives. A level's counts (its nodes and
+  tasks, the small nodes so far, the next raw node) stay on the device: the kernels
+  are launched over the level's capacity and read them there, and the host learns
+  whether the phase goes on from a non-blocking read, LOOKAHEAD levels late
+  (_LevelCounts), so the device never waits for it between levels (Sponza: ~3 ms of
+  ~50 less idle time). The work-items of a launch pick their task by spread_index so
+  that the level's tasks, the first ones of the launch, spread over all cores.
 - small nodes (at most `small_max`, see _small_max): one work-item builds each whole
   subtree sequentially and in place, all in one launch at the end. Nodes of fewer than
   4 * bins primitives use max(4, N / 4) bins: evaluating 3 * bins candidates would cost
@@ -58,6 +63,10 @@ SMALL_MIN, SMALL_MAX = EXACT_MAX, 16384  # small-subtree threshold range (see _s
 SMALL_DIV = 32     # n / SMALL_DIV: leaves >= ~32 subtrees to balance over the cores
 MAX_BINS = 128
 MAX_PRIMS = 1 << 30     # ids ride in the records' lo.w (kernels/binned_sah.cl ID_TAG)
+LOOKAHEAD = 1      # large-node levels enqueued before the host knows they have nodes
+# levels of the large-node phase: DEPTH_GUARD binned ones, then median splits, which
+# halve (n < 2^30), and the LOOKAHEAD ones enqueued after the last
+MAX_LARGE_LEVELS = DEPTH_GUARD + 32 + LOOKAHEAD
 
 
 def _small_max(n: int) -> int:
@@ -93,12 +102,16 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
     cb_root = reduce_bounds(dev, geom.centroids, n, timer, points=True)   # box centres
     root_box = reduce_bounds(dev, geom.boxes, n, timer)
 
-    # small-node list: node, begin, end, info (uint), centroid bounds (Box); grown on demand
-    sm = _SmallList(dev, min(n, 4 * (n // small_max) + 64))
-    n_small = 0
-
     cap_f = n // small_max + 2                       # large nodes of one level are disjoint
     cap_t = n // TASK_SIZE + cap_f + 2
+    # launch sizes of the per-level kernels that spread work over the cores: powers of
+    # two (kernels/binned_sah.cl spread_index)
+    task_launch, node_launch = (1 << (c - 1).bit_length() for c in (cap_t, cap_f))
+    # small-node list: node, begin, end, info (uint), centroid bounds (Box); at most
+    # 2 cap_f children a level, each with a primitive of its own
+    cap_s = max(1, min(n, 2 * cap_f * MAX_LARGE_LEVELS))
+    sm_bufs = [dev.empty(4 * cap_s) for _ in range(4)]
+    sm_cb = dev.empty(32 * cap_s)
     f = [[dev.empty(4 * cap_f) for _ in range(4)] for _ in range(2)]   # node, begin, end, ntask/first
     f_cb = [dev.empty(32 * cap_f) for _ in range(2)]
     ch = [dev.empty(4 * 2 * cap_f) for _ in range(3)]                  # node, begin, end
@@ -108,91 +121,102 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
     t_cb = dev.empty(2 * 32 * cap_t)                                   # per task: left, right
     part_bins = dev.empty(32 * 3 * bins * cap_t)
     part_cnt = dev.empty(4 * 3 * bins * cap_t)
+    # the level's counters live on the device: nodes on this level, its tasks, small
+    # nodes so far, the next raw node, and the next level's nodes (a scan's total)
+    n_level, n_tasks, n_small, next_node, n_next = (dev.empty(4) for _ in range(5))
 
     if n > small_max:
-        nf = 1
-        dev.seed(f[0], (0, 0, n, 0))
+        dev.seed(f[0] + [n_level, n_tasks, n_small, next_node],
+                 (0, 0, n, 0, 1, -(-n // TASK_SIZE), 0, 1))
         cl.enqueue_copy(dev.queue, f_cb[0], cb_root, byte_count=32)
-        ntask = _expand(dev, ks, f[0], 1, tasks, timer, ntask=-(-n // TASK_SIZE))
+        dev.run(ks["expand_tasks"], 1, n_level, f[0][1], f[0][2], f[0][3], TASK_SIZE,
+                tasks[0], tasks[1], tasks[2], timer=timer, stage="setup")
+        levels = _LevelCounts(dev, n_next)
     else:
-        nf = 0
-        dev.seed(sm.bufs, (0, 0, n, 0))
-        cl.enqueue_copy(dev.queue, sm.cb, cb_root, byte_count=32)
-        n_small = 1
+        dev.seed(sm_bufs + [n_small, next_node], (0, 0, n, 0, 1, 1))
+        cl.enqueue_copy(dev.queue, sm_cb, cb_root, byte_count=32)
+        levels = None
 
-    next_node, depth, par = 1, 0, 0
-    while nf:
+    depth, par = 0, 0
+    while levels is not None and levels.more(depth):
         fn, fb, fe, ff = f[0]
-        dev.run(ks["bin_tasks"], ntask, ntask, tasks[0], tasks[1], tasks[2], f_cb[0],
+        dev.run(ks["bin_tasks"], task_launch, n_tasks, tasks[0], tasks[1], tasks[2], f_cb[0],
                 rec[par], part_bins, part_cnt, local=1, timer=timer, stage="bin")
-        dev.run(ks["split_large"], nf, nf, fn, fb, fe, f_cb[0], ff, tasks[2], part_bins, part_cnt,
-                ct, ci, depth >= DEPTH_GUARD, next_node, raw, s_axis, s_bin, tasks[3], tasks[4],
-                ch[0], ch[1], ch[2], float(geom.area_scale), local=1, timer=timer, stage="bin")
-        dev.run(ks["partition_tasks"], ntask, ntask, tasks[0], tasks[1], tasks[2], f_cb[0], s_axis,
-                s_bin, tasks[3], tasks[4], rec[par], rec[1 - par], t_cb,
+        dev.run(ks["split_large"], node_launch, n_level, fn, fb, fe, f_cb[0], ff, tasks[2], part_bins,
+                part_cnt, ct, ci, depth >= DEPTH_GUARD, next_node, raw, s_axis, s_bin, tasks[3],
+                tasks[4], ch[0], ch[1], ch[2], float(geom.area_scale), local=1, timer=timer,
+                stage="bin")
+        dev.run(ks["partition_tasks"], task_launch, n_tasks, tasks[0], tasks[1], tasks[2], f_cb[0],
+                s_axis, s_bin, tasks[3], tasks[4], rec[par], rec[1 - par], t_cb,
                 local=1, timer=timer, stage="partition")
-        nc = 2 * nf
-        dev.run(ks["classify_children"], nc, nc, ch[1], ch[2], small_max, large_flag,
-                timer=timer, stage="setup")
-        n_large = exclusive_scan(dev, large_flag, nc, timer=timer, stage="setup")
-        sm.reserve(n_small + nc - n_large)
+        dev.run(ks["classify_children"], 2 * cap_f, n_level, ch[1], ch[2], small_max, 2 * cap_f,
+                large_flag, timer=timer, stage="setup")
+        exclusive_scan(dev, large_flag, 2 * cap_f, timer=timer, stage="setup",
+                       read_total=False, total=n_next)
         gn, gb, ge, gt = f[1]
+        cl.enqueue_fill_buffer(dev.queue, gt, np.uint32(0), 0, 4 * cap_f)   # tasks per node
         info = (1 - par) | ((depth + 1) << 1)
-        dev.run(ks["emit_children"], nc, nc, ch[0], ch[1], ch[2], f_cb[0], ff, s_axis, tasks[2],
-                t_cb, small_max, large_flag, n_small, info, TASK_SIZE, gn, gb, ge, f_cb[1], gt,
-                *sm.bufs[:3], sm.cb, sm.bufs[3], timer=timer, stage="setup")
-        n_small += nc - n_large
-        next_node += nc
-        nf = n_large
+        dev.run(ks["emit_children"], 2 * cap_f, n_level, ch[0], ch[1], ch[2], f_cb[0], ff,
+                s_axis, tasks[2], t_cb, small_max, large_flag, n_small, info, TASK_SIZE,
+                gn, gb, ge, f_cb[1], gt, *sm_bufs[:3], sm_cb, sm_bufs[3], timer=timer,
+                stage="setup")
+        dev.run(ks["next_level"], 1, n_level, n_next, n_small, next_node, local=1,
+                timer=timer, stage="setup")
+        levels.read_next()
         f.reverse()
         f_cb.reverse()
         par = 1 - par
         depth += 1
-        if nf:
-            ntask = _expand(dev, ks, f[0], nf, tasks, timer)
+        exclusive_scan(dev, f[0][3], cap_f, timer=timer, stage="setup", read_total=False,
+                       total=n_tasks)
+        dev.run(ks["expand_tasks"], cap_f, n_level, f[0][1], f[0][2], f[0][3], TASK_SIZE,
+                tasks[0], tasks[1], tasks[2], timer=timer, stage="setup")
 
+    counts = np.empty(2, np.uint32)
+    for k, buf in enumerate((n_small, next_node)):
+        cl.enqueue_copy(dev.queue, counts[k:k + 1], buf)
+    n_small, next_node = int(counts[0]), int(counts[1])
     n_desc = dev.empty(4 * n_small)
-    dev.run(ks["build_small"], n_small, n_small, *sm.bufs[:3], sm.cb, sm.bufs[3], rec[0], rec[1],
+    dev.run(ks["build_small"], n_small, n_small, *sm_bufs[:3], sm_cb, sm_bufs[3], rec[0], rec[1],
             prim_order, policy.leaf_size, policy.max_leaf_size, ct, ci, DEPTH_GUARD, root_box,
             EXACT_AREA, float(EXACT_DENSITY / n), float(geom.area_scale), n_desc,
             local=1, timer=timer, stage="small")
     desc_first = dev.empty(4 * n_small)
     n_raw = next_node + exclusive_scan(dev, n_desc, n_small, out=desc_first, timer=timer,
                                        stage="small")
-    dev.run(ks["place_small"], n_small, n_small, sm.bufs[0], sm.bufs[1], rec[1], desc_first,
+    dev.run(ks["place_small"], n_small, n_small, sm_bufs[0], sm_bufs[1], rec[1], desc_first,
             n_desc, next_node, raw, timer=timer, stage="small")
     # rec[0] holds the boxes in leaf order (ids in lo.w, which finalize overwrites)
     return RawTree(raw, n_raw, prim_order, sah_collapse=False, boxes_in_order=rec[0],
                    stages=("bounds", "setup", "bin", "partition", "small", "finalize"))
 
 
-def _expand(dev, ks, fr, nf, tasks, timer, ntask=None):
-    """Task list of a level: ceil(count / TASK_SIZE) tasks per node, node-major.
-    fr[3] holds each node's task count, scanned here into its first task index (for
-    the root alone the caller passes ntask, its first task being 0)."""
-    _, fb, fe, ft = fr
-    if ntask is None:
-        ntask = exclusive_scan(dev, ft, nf, timer=timer, stage="setup")
-    dev.run(ks["expand_tasks"], nf, nf, fb, fe, ft, TASK_SIZE, tasks[0], tasks[1], tasks[2],
-            timer=timer, stage="setup")
-    return int(ntask)
+class _LevelCounts:
+    """Whether the large-node phase goes on, from the device's count of each level's
+    large children (n_next), read without blocking: the host enqueues up to LOOKAHEAD
+    levels before it knows whether they have nodes, so the device has the next level
+    queued instead of idling while the host reads (the kernels took the level's sizes
+    from two blocking 4-byte reads a level before, ~0.2 ms each on PoCL). A level
+    enqueued after the last one finds n_level = 0 and does nothing."""
 
+    def __init__(self, dev, n_next):
+        self.dev, self.n_next = dev, n_next
+        self.pending = []                 # (host array, event) per level, oldest first
+        self.last = 1                     # nodes on the newest level known: the root's
 
-class _SmallList:
-    """The small nodes found so far (device arrays); grows by copying when full."""
+    def read_next(self):
+        out = np.empty(1, np.uint32)
+        ev = cl.enqueue_copy(self.dev.queue, out, self.n_next, is_blocking=False)
+        self.pending.append((out, ev))
 
-    def __init__(self, dev, cap):
-        self.dev, self.cap = dev, max(1, cap)
-        self.bufs = [dev.empty(4 * self.cap) for _ in range(4)]     # node, begin, end, info
-        self.cb = dev.empty(32 * self.cap)
-
-    def reserve(self, need):
-        if need <= self.cap:
-            return
-        dev, old, old_cb, n_old = self.dev, self.bufs, self.cb, self.cap
-        self.cap = max(need, 2 * self.cap)
-        self.bufs = [dev.empty(4 * self.cap) for _ in range(4)]
-        self.cb = dev.empty(32 * self.cap)
-        for dst, src in zip(self.bufs, old):
-            cl.enqueue_copy(dev.queue, dst, src, byte_count=4 * n_old)
-        cl.enqueue_copy(dev.queue, self.cb, old_cb, byte_count=32 * n_old)
+    def more(self, depth: int) -> bool:
+        """Level `depth` may have nodes: the newest level known had some."""
+        while len(self.pending) > LOOKAHEAD:
+            out, ev = self.pending.pop(0)
+            ev.wait()
+            self.last = int(out[0])
+        if self.last == 0:
+            return False
+        if depth >= MAX_LARGE_LEVELS:
+            raise RuntimeError("binned_sah: the large-node phase did not terminate")
+        return True
