@@ -110,11 +110,11 @@ def _patch(src: str) -> str:
     return src
 
 
-def trace(dev, kernel, nodes_buf, n_nodes, tri8_buf, prims_buf, o, d):
+def trace(dev, kernel, nodes_buf, n_nodes, tri8_buf, prims_buf, o, d, tri_scale=1.0):
     ob, db, _, _ = ray_buffers(dev, o, d, None, None)
     out = result_buffers(dev, len(o), True)
-    ev = dev.run(kernel, len(o), nodes_buf, n_nodes, tri8_buf, prims_buf, ob, db, len(o),
-                 None, None, 0.0, float(np.inf), *out[1], local=64)
+    ev = dev.run(kernel, len(o), nodes_buf, n_nodes, tri8_buf, float(tri_scale), prims_buf, ob,
+                 db, len(o), None, None, 0.0, float(np.inf), *out[1], local=64)
     hits = Hits(*read_results(dev, out, len(o), "quantised traversal", o, d))
     return hits, (ev.profile.end - ev.profile.start) * 1e-9
 
@@ -137,7 +137,8 @@ def bench_mesh(name, runs):
         hits = {}
         for r in range(runs + 1):
             for key, k, buf in (("plain", k_plain, nodes_buf), ("quant", k_quant, q_buf)):
-                h, sec = trace(dev, k, buf, wide.n_nodes, tri8_buf, prims_buf, o, d)
+                h, sec = trace(dev, k, buf, wide.n_nodes, tri8_buf, prims_buf, o, d,
+                               wide.tri_scale)
                 hits[key] = h
                 if r:
                     times[key].append(sec)

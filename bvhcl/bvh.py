@@ -3,8 +3,10 @@ queries and file format; build() runs geometry -> builder -> finalize on a devic
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 import time
+import warnings
 
 import numpy as np
 
@@ -14,7 +16,7 @@ from .builders.auto import candidates as auto_candidates
 from .cost import CostModel, sah_cost
 from .device import Timer, get_device
 from .finalize import NODE_DTYPE, finalize
-from .geometry import tri8_bytes, tri_blocks, upload
+from .geometry import tri8_bytes, tri_blocks, tri_scale, upload
 from .mesh import Mesh, as_mesh
 from .synced import DeviceSyncedNodes
 
@@ -33,9 +35,12 @@ class BVH(DeviceSyncedNodes):
 
     def __init__(self, mesh: Mesh, nodes, prim_ids, depth: int, method: str, options: dict,
                  cost: CostModel, policy: LeafPolicy, timings=None, compile_seconds=0.0,
-                 device=None, buffers=None):
+                 device=None, buffers=None, tri_scale=None):
         self.mesh = mesh
         self.nodes = nodes
+        # the device triangles' units (geometry.tri_scale; `buffers` made in them): fixed
+        # for the tree's life, as refits rewrite the triangles in the same units
+        self.tri_scale = root_tri_scale(nodes) if tri_scale is None else tri_scale
         self.prim_ids = prim_ids
         self.depth = int(depth)
         self.method = method
@@ -58,7 +63,8 @@ class BVH(DeviceSyncedNodes):
         if self._buffers is None or dev is not self._device:
             tris = self.mesh.vertices[self.mesh.faces[self.prim_ids]] if len(self.prim_ids) else \
                 np.zeros((0, 3, 3), np.float32)
-            self._buffers = (dev.to_device(self.nodes), dev.to_device(tri_blocks(tris)),
+            self._buffers = (dev.to_device(self.nodes),
+                             dev.to_device(tri_blocks(tris, self.tri_scale)),
                              dev.to_device(self.prim_ids))
             self._device = dev
         return dev, self._buffers
@@ -80,16 +86,17 @@ class BVH(DeviceSyncedNodes):
         units of |direction|; tmin/tmax scalars or (n,) arrays; hits with tmin <= t < tmax.
         uv=False skips barycentrics (zeros); return_steps adds per-ray step counts."""
         dev, (nb, tb, pb) = self._device_buffers(device)
-        t, prim, u, v, steps = traverse.trace(dev, nb, self.n_nodes, tb, pb, self.depth,
-                                              origins, directions, tmin, tmax,
+        t, prim, u, v, steps = traverse.trace(dev, nb, self.n_nodes, tb, self.tri_scale, pb,
+                                              self.depth, origins, directions, tmin, tmax,
                                               want_uv=uv, count_steps=return_steps)
         return traverse.Hits(t, prim, u, v, steps)
 
     def occluded(self, origins, directions, tmin=0.0, tmax=np.inf, *, device=None) -> np.ndarray:
         """True where any triangle is hit with tmin <= t < tmax (stops at the first)."""
         dev, (nb, tb, pb) = self._device_buffers(device)
-        _, hit, _, _, _ = traverse.trace(dev, nb, self.n_nodes, tb, pb, self.depth,
-                                         origins, directions, tmin, tmax, any_hit=True)
+        _, hit, _, _, _ = traverse.trace(dev, nb, self.n_nodes, tb, self.tri_scale, pb,
+                                         self.depth, origins, directions, tmin, tmax,
+                                         any_hit=True)
         return hit.astype(bool)
 
     # --- layouts and updates (implemented in wide.py and refit.py) -------------------
@@ -157,9 +164,27 @@ class BVH(DeviceSyncedNodes):
                 "traversal_cost": self.cost.traversal_cost,
                 "intersection_cost": self.cost.intersection_cost,
                 "leaf_size": self.policy.leaf_size, "max_leaf_size": self.policy.max_leaf_size}
-        with open(path, "wb") as f:
-            np.savez(f, meta=np.array(json.dumps(meta)), nodes=self.nodes, prim_ids=self.prim_ids,
-                     vertices=self.mesh.vertices, faces=self.mesh.faces)
+        save_npz(path, meta, nodes=self.nodes, prim_ids=self.prim_ids,
+                 vertices=self.mesh.vertices, faces=self.mesh.faces)
+
+
+def save_npz(path, meta: dict, **arrays):
+    """meta (as JSON) and arrays into the .npz `path`, all or nothing: written to a
+    temporary file beside it and renamed over it, so a failure (metadata that is not
+    JSON, a full disk) leaves an existing file as it was."""
+    text = json.dumps(meta)                       # fails before any file is touched
+    path = pathlib.Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, meta=np.array(text), **arrays)
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise OSError(e.errno, f"{path}: cannot write ({e.strerror})") from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def load(path, device=None):
@@ -230,6 +255,11 @@ def _meta_int(meta, key) -> int:
     if not isinstance(v, int) or isinstance(v, bool):
         raise ValueError(f"metadata {key!r} is {v!r}, expected an integer")
     return v
+
+
+def root_tri_scale(nodes) -> float:
+    """geometry.tri_scale of a binary tree's root box (1 for an empty tree)."""
+    return tri_scale(nodes["lo"][0], nodes["hi"][0]) if len(nodes) else 1.0
 
 
 def single_leaf(mesh: Mesh) -> np.ndarray:
@@ -369,6 +399,9 @@ def validate_tree(nodes, prim_ids, mesh: Mesh):
 MAX_FACES = 1 << 30      # kernels/bottom_up.h COUNT_TAG, binned_sah.cl ID_TAG
 
 
+DEPTH_FALLBACK = "binned_sah"   # the builder of trees too deep to trace (build())
+
+
 def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
           max_leaf_size: int | None = None, traversal_cost: float = 1.0,
           intersection_cost: float = 1.0, **options) -> BVH:
@@ -384,7 +417,9 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
     this many primitives become leaves. max_leaf_size (default max(8, leaf_size)): the
     largest leaf that SAH termination or collapse may make. traversal_cost (1.0),
     intersection_cost (1.0): the SAH cost model. Other keyword options go to the builder.
-    At most 2^30 - 1 faces (ValueError above)."""
+    At most 2^30 - 1 faces (ValueError above). A tree deeper than traversal can go
+    (traverse.MAX_DEPTH, 255; PLOC on long chains of nested triangles) is built again
+    with DEPTH_FALLBACK, with a RuntimeWarning."""
     mesh = as_mesh(mesh)
     if method == "auto":
         return _build_auto(mesh, leaf_size, device, options, max_leaf_size=max_leaf_size,
@@ -395,15 +430,13 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
         known = ", ".join(builder.defaults) or "none"
         raise ValueError(f"method {method!r}: unknown option(s) {', '.join(sorted(unknown))} "
                          f"(its options: {known})")
-    opts = {**builder.defaults, **options}
-    if not (isinstance(leaf_size, (int, np.integer)) and 1 <= leaf_size <= 64):
-        raise ValueError(f"leaf_size: expected an integer in [1, 64], got {leaf_size!r}")
-    max_leaf_size = max(8, leaf_size) if max_leaf_size is None else max_leaf_size
-    if not (isinstance(max_leaf_size, (int, np.integer)) and leaf_size <= max_leaf_size <= 64):
-        raise ValueError(f"max_leaf_size: expected an integer in [leaf_size={leaf_size}, 64], "
-                         f"got {max_leaf_size!r}")
-    policy = LeafPolicy(int(leaf_size), int(max_leaf_size))
-    cost = CostModel(float(traversal_cost), float(intersection_cost))
+    # numpy scalars as Python values: options are saved as JSON (BVH.save)
+    opts = {**builder.defaults, **{k: v.item() if isinstance(v, np.generic) else v
+                                   for k, v in options.items()}}
+    if max_leaf_size is None:
+        max_leaf_size = max(8, leaf_size) if isinstance(leaf_size, (int, np.integer)) else 8
+    policy = LeafPolicy(leaf_size, max_leaf_size)       # ValueErrors name the argument
+    cost = CostModel(traversal_cost, intersection_cost)
     dev = get_device(device)
     if mesh.n_faces >= MAX_FACES:
         raise ValueError(f"mesh: {mesh.n_faces} faces; bvhcl builds at most {MAX_FACES - 1} "
@@ -417,16 +450,31 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
     compile0 = dev.compile_seconds
     timer = Timer()
     wall0 = time.perf_counter()
-    geom = upload(dev, mesh, timer)
-    raw = builder.build(geom, policy, cost, timer, **opts)
-    fin = finalize(geom, raw, policy, cost, timer)
+    try:
+        geom = upload(dev, mesh, timer)
+        raw = builder.build(geom, policy, cost, timer, **opts)
+        fin = finalize(geom, raw, policy, cost, timer)
+    except BaseException:
+        # a CPU device reads the mesh's arrays in place (Device.read_only): let the queued
+        # kernels finish before the error frees them (a bad option raised after the
+        # upload used to crash the process)
+        dev.finish()
+        raise
+    if fin.depth > traverse.MAX_DEPTH and method != DEPTH_FALLBACK:
+        # only a clustering builder gets here (PLOC on nested triangles: one merge per
+        # level); binned SAH bounds its depth (DEPTH_GUARD)
+        warnings.warn(f"method {method!r}: the tree's depth {fin.depth} exceeds the "
+                      f"traversal's limit {traverse.MAX_DEPTH}; built with "
+                      f"{DEPTH_FALLBACK!r} instead (bvh.method)", RuntimeWarning, stacklevel=2)
+        return build(mesh, DEPTH_FALLBACK, leaf_size, dev, max_leaf_size=max_leaf_size,
+                     traversal_cost=traversal_cost, intersection_cost=intersection_cost)
     wall = time.perf_counter() - wall0
     timings = timer.seconds()
     timings["total"] = sum(timings.values())
     compile_s = dev.compile_seconds - compile0
     timings["wall"] = wall - compile_s
     return BVH(mesh, fin.nodes, fin.prim_ids, fin.depth, method, opts, cost, policy, timings,
-               compile_s, dev, (fin.nodes_buf, fin.tris_buf, fin.prims_buf))
+               compile_s, dev, (fin.nodes_buf, fin.tris_buf, fin.prims_buf), fin.tri_scale)
 
 
 def _build_auto(mesh, leaf_size, device, options, **common) -> BVH:

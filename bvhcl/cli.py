@@ -138,30 +138,52 @@ def cmd_demo(args):
 PASS_THROUGH = {"bench": "bench", "stress": "stress"}
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {v}")
+    return v
+
+
+def run_reporting_errors(prog: str, fn, *args) -> int:
+    """fn(*args)'s exit status; a ValueError or OSError (bad input: a missing file, an
+    option the library refuses) becomes one 'prog: error: ...' line and status 2, as
+    argparse reports its own errors, instead of a traceback."""
+    try:
+        return fn(*args) or 0
+    except (ValueError, OSError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+
+
 def main(argv=None):
     from . import methods
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in PASS_THROUGH:
         import importlib
         module = importlib.import_module(f".{PASS_THROUGH[argv[0]]}", __package__)
-        return module.main(argv[1:]) or 0
+        return run_reporting_errors(f"bvhcl {argv[0]}", module.main, argv[1:])
     p = argparse.ArgumentParser(prog="bvhcl", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
     sub.add_parser("devices", help="list OpenCL devices, CPU first")
     b = sub.add_parser("build", help="build a BVH and print its stats and stage timings")
     b.add_argument("mesh", nargs="?", default="default")
     b.add_argument("--method", default="binned_sah" if "binned_sah" in methods() else "midpoint",
-                   choices=methods())
+                   choices=methods() + ["auto"])
     b.add_argument("--leaf-size", type=int, default=4)
-    b.add_argument("--runs", type=int, default=1, help="builds to take the median of")
+    b.add_argument("--runs", type=positive_int, default=1, help="builds to take the median of")
     b.add_argument("--device", default=None)
     b.add_argument("--out", default=None, help="save the BVH (.npz)")
     t = sub.add_parser("trace", help="trace rays; Mrays/s and agreement with Embree")
     t.add_argument("mesh", nargs="?", default="default")
     t.add_argument("--method", default="binned_sah" if "binned_sah" in methods() else "midpoint",
-                   choices=methods())
+                   choices=methods() + ["auto"])
     t.add_argument("--rays", choices=["camera", "random"], default="camera")
-    t.add_argument("--n", type=int, default=262_144)
+    t.add_argument("--n", type=positive_int, default=262_144)
     t.add_argument("--device", default=None)
     sub.add_parser("bench", help="benchmark suite (python -m bvhcl bench --help)")
     sub.add_parser("stress", help="stress suite table (python -m bvhcl stress --help)")
@@ -171,7 +193,7 @@ def main(argv=None):
     if rest:
         p.error("unrecognized arguments: " + " ".join(rest))
     handler = {"devices": cmd_devices, "build": cmd_build, "trace": cmd_trace, "demo": cmd_demo}
-    return handler[args.cmd](args) or 0
+    return run_reporting_errors(f"bvhcl {args.cmd}", handler[args.cmd], args)
 
 
 if __name__ == "__main__":

@@ -18,9 +18,18 @@ class CostModel:
 
     def __post_init__(self):
         for name in ("traversal_cost", "intersection_cost"):
-            v = getattr(self, name)
+            v = real_number(name, getattr(self, name))
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a positive finite number, got {v!r}")
+            object.__setattr__(self, name, v)
+
+
+def real_number(name: str, v) -> float:
+    """v as a float; ValueError naming `name` for anything but a real number (bools and
+    strings included)."""
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name}: expected a number, got {v!r}")
+    return float(v)
 
 
 def box_areas(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -99,12 +99,21 @@ def _describe(dev: cl.Device) -> str:
 
 
 def _pick(spec, candidates):
-    if isinstance(spec, int):
+    names = "; ".join(f"{i}: {_describe(d)}" for i, d in enumerate(candidates))
+    if isinstance(spec, (bool, np.bool_)) or not isinstance(spec, (int, np.integer, str)):
+        raise ValueError(f"device: expected an index, a name or 'platform:device', got "
+                         f"{spec!r} (have: {names})")
+    if not isinstance(spec, str):
+        if not 0 <= spec < len(candidates):
+            raise ValueError(f"device: index {spec} out of range (have: {names})")
         return candidates[spec]
     m = re.fullmatch(r"(\d+)(?::(\d+))?", spec.strip())
     if m:   # pyopencl's PYOPENCL_CTX form "platform[:device]"
-        plat = cl.get_platforms()[int(m.group(1))]
-        return plat.get_devices()[int(m.group(2) or 0)]
+        plats = cl.get_platforms()
+        p, k = int(m.group(1)), int(m.group(2) or 0)
+        if p >= len(plats) or k >= len(plats[p].get_devices()):
+            raise ValueError(f"device {spec!r}: no such platform:device (have: {names})")
+        return plats[p].get_devices()[k]
     matches = [d for d in candidates if spec.lower() in _describe(d).lower()]
     if not matches:
         names = "; ".join(_describe(d) for d in candidates)

@@ -37,7 +37,7 @@ import numpy as np
 from . import rays as raysets
 from .builders import methods
 from .bvh import BVH, build
-from .cost import sah_cost_device
+from .cost import real_number, sah_cost_device
 from .device import get_device
 from .mesh import as_mesh
 
@@ -88,12 +88,17 @@ class DynamicBVH:
                  max_degradation: float | None = None, device=None, **build_options):
         if policy not in POLICIES:
             raise ValueError(f"policy: expected one of {', '.join(POLICIES)}, got {policy!r}")
-        if not (isinstance(rays_per_frame, (int, np.integer)) and rays_per_frame >= 0):
+        if isinstance(rays_per_frame, (bool, np.bool_)) or \
+                not (isinstance(rays_per_frame, (int, np.integer)) and rays_per_frame >= 0):
             raise ValueError(f"rays_per_frame: expected a non-negative integer, got {rays_per_frame!r}")
-        if trace_cost is not None and not (np.isfinite(trace_cost) and trace_cost > 0):
-            raise ValueError(f"trace_cost: expected a positive number or None, got {trace_cost!r}")
-        if max_degradation is not None and not (max_degradation >= 1):
-            raise ValueError(f"max_degradation: expected a number >= 1 or None, got {max_degradation!r}")
+        if trace_cost is not None:
+            trace_cost = real_number("trace_cost", trace_cost)
+            if not (np.isfinite(trace_cost) and trace_cost > 0):
+                raise ValueError(f"trace_cost: expected a positive number or None, got {trace_cost!r}")
+        if max_degradation is not None:
+            max_degradation = real_number("max_degradation", max_degradation)
+            if not max_degradation >= 1:
+                raise ValueError(f"max_degradation: expected a number >= 1 or None, got {max_degradation!r}")
         self.method = method or default_method()
         self.policy = policy
         self.rays_per_frame = int(rays_per_frame)
@@ -165,6 +170,9 @@ class DynamicBVH:
         rebuilds per the policy and returns the tree (also self.bvh). changed: as for
         BVH.refit (only used when it refits)."""
         t0 = time.perf_counter()
+        if changed is not None:                 # checked on every path, used by refits
+            from .refit import check_changed
+            check_changed(changed, self.bvh.mesh.n_faces)
         action = self._choose()
         if action == "rebuild":
             from .refit import _with_vertices, check_vertices

@@ -18,7 +18,7 @@ import pyopencl as cl
 from .builders import BottomUp, LeafPolicy, RawTree, collapse_rule
 from .cost import CostModel
 from .device import Timer
-from .geometry import Geometry, gather_triangles
+from .geometry import Geometry, gather_triangles, scale_triangles, tri_scale
 from .prims import exclusive_scan, sort_blocks
 
 NODE_DTYPE = np.dtype([("lo", "<f4", (3,)), ("first", "<u4"), ("hi", "<f4", (3,)), ("count", "<u4")])
@@ -34,6 +34,7 @@ class Finalized:
     prims_buf: object
     tris_buf: object
     depth: int
+    tri_scale: float        # tris_buf is in these units (geometry.tri_scale)
 
 
 def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
@@ -63,7 +64,9 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
     pending = cl.enqueue_copy(dev.queue, host_nodes, nodes, is_blocking=False)
     cl.enqueue_copy(dev.queue, host_prims, prims)
     pending.wait()
-    return Finalized(host_nodes, host_prims, nodes, prims, tris, depth)
+    scale = tri_scale(host_nodes["lo"][0], host_nodes["hi"][0]) if n_nodes else 1.0
+    scale_triangles(dev, tris, geom.n, scale, timer)
+    return Finalized(host_nodes, host_prims, nodes, prims, tris, depth, scale)
 
 
 def _emit_range(geom, tree, bu, ks, timer):

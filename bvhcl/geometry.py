@@ -102,15 +102,43 @@ def tri8_bytes(n: int) -> int:
     return 288 * max(1, (n + 7) // 8)
 
 
-def tri_blocks(tris: np.ndarray) -> np.ndarray:
+def tri_blocks(tris: np.ndarray, scale: float = 1.0) -> np.ndarray:
     """Leaf-ordered triangles (n, 3, 3) in the device layout both traversals read
     (kernels/bvh.h tri8_at): per block of 8 triangles 9 rows of 8 lanes, v0x v0y v0z
     v1x ... v2z (36 bytes a triangle; padding lanes 0), so a leaf is tested 8 triangles
-    at a time with float8 operations."""
+    at a time with float8 operations; times `scale` (the tree's tri_scale)."""
     nb = (len(tris) + 7) // 8
     out = np.zeros((max(nb, 1) * 8, 3, 3), np.float32)
     out[:len(tris)] = tris
+    if scale != 1.0:
+        out *= np.float32(scale)
     return np.ascontiguousarray(out.reshape(-1, 8, 9).transpose(0, 2, 1))
+
+
+TRI_SAFE = 40   # tri_scale leaves scenes whose coordinates are within 2^+-40 unscaled
+
+
+def tri_scale(lo, hi) -> float:
+    """The power of two s the device triangles are stored in (s times mesh units; the
+    rays are scaled alike in kernels/ray.h, exactly, so hits do not change): 1 for a
+    scene whose largest coordinate magnitude M (of its root box lo, hi) is within
+    2^+-TRI_SAFE, else s with s * M in [0.5, 1). Unscaled, the watertight test's
+    products of coordinates overflow beyond ~1e19 units and vanish below ~1e-19, and
+    every ray missed (with unit directions from ~1e13). A function of the root box
+    alone, so a saved tree gets its scale back on load."""
+    big = max(float(np.max(np.abs(lo))), float(np.max(np.abs(hi))))
+    if not (math.isfinite(big) and big > 0.0) or 2.0 ** -TRI_SAFE <= big <= 2.0 ** TRI_SAFE:
+        return 1.0
+    _, e = math.frexp(big)                    # big = f * 2^e, f in [0.5, 1)
+    return math.ldexp(1.0, max(-126, min(126, -e)))
+
+
+def scale_triangles(dev: Device, tri8, n: int, s: float, timer: Timer):
+    """tri8 (n triangles) times s, in place."""
+    if s != 1.0:
+        ks = dev.kernels("geometry.cl")
+        rows = tri8_bytes(n) // 32
+        dev.run(ks["scale_rows"], rows, tri8, rows, float(s), timer=timer, stage="finalize")
 
 
 def gather_triangles(dev: Device, geom: Geometry, prim_order, timer: Timer):

@@ -36,7 +36,8 @@ class Mesh:
         import trimesh
         path = pathlib.Path(path)
         if not path.is_file():
-            raise ValueError(f"mesh file {str(path)!r} does not exist")
+            what = "is a directory, not a mesh file" if path.is_dir() else "does not exist"
+            raise ValueError(f"mesh file {str(path)!r} {what}")
         try:
             tm = trimesh.load(str(path), force="mesh", process=False)
         except Exception as e:  # trimesh raises many types for broken files
@@ -86,11 +87,29 @@ def as_mesh(obj, faces=None) -> Mesh:
         return Mesh(*obj)
     if hasattr(obj, "vertices") and hasattr(obj, "faces"):
         return Mesh.from_trimesh(obj)
-    arr = np.asarray(obj)
+    try:
+        arr = np.asarray(obj)
+    except ValueError:                      # ragged: a [vertices, faces] list?
+        if isinstance(obj, list) and len(obj) == 2:
+            return Mesh(*obj)
+        raise ValueError("mesh: a ragged nested list is neither an (n, 3, 3) triangle array "
+                         "nor [vertices, faces]") from None
     if arr.ndim == 3:
         return Mesh.from_triangles(arr)
     raise ValueError("mesh: expected a Mesh, (vertices, faces), an (n, 3, 3) triangle array, "
                      f"a trimesh.Trimesh or a file path; got {type(obj).__name__}")
+
+
+def _check_indices(f: np.ndarray, n_vertices: int):
+    """ValueError naming the first face with an index < 0 or >= n_vertices."""
+    if f.min() < 0:
+        bad = np.flatnonzero((f < 0).any(axis=1))
+        raise ValueError(f"faces: {len(bad)} faces have negative indices; first is face "
+                         f"{bad[0]} {f[bad[0]].tolist()}")
+    if f.max() >= n_vertices:
+        bad = np.flatnonzero((f >= n_vertices).any(axis=1))
+        raise ValueError(f"faces: {len(bad)} faces index past the {n_vertices} vertices; "
+                         f"first is face {bad[0]} {f[bad[0]].tolist()}")
 
 
 def _validate(vertices, faces):
@@ -98,29 +117,24 @@ def _validate(vertices, faces):
     f = np.asarray(faces)
     if v.dtype == object or not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
         raise ValueError(f"vertices: expected a float array, got dtype {v.dtype}")
+    # empty: [], (0,) or (0, k); (3, 0) is three vertices without coordinates
     if v.ndim != 2 or v.shape[1] != 3:
-        if not (v.size == 0 and v.ndim <= 2):
+        if not (v.size == 0 and v.ndim <= 2 and len(v) == 0):
             raise ValueError(f"vertices: expected shape (V, 3), got {v.shape}")
         v = v.reshape(0, 3)
-    if f.size == 0 and f.ndim <= 2:
+    if f.size == 0 and f.ndim <= 2 and len(f) == 0:
         f = f.reshape(0, 3).astype(np.int64)
     if not np.issubdtype(f.dtype, np.integer):
         if np.issubdtype(f.dtype, np.floating) and np.all(np.isfinite(f)) and np.all(f == np.round(f)):
+            if f.ndim == 2 and f.shape[1:] == (3,) and len(f):
+                _check_indices(f, len(v))        # before the cast: 1e20 would wrap around
             f = f.astype(np.int64)
         else:
             raise ValueError(f"faces: expected an integer array, got dtype {f.dtype}")
     if f.ndim != 2 or f.shape[1] != 3:
         raise ValueError(f"faces: expected shape (F, 3), got {f.shape}")
     if len(f):
-        fmin, fmax = f.min(), f.max()
-        if fmin < 0:
-            bad = np.flatnonzero((f < 0).any(axis=1))
-            raise ValueError(f"faces: {len(bad)} faces have negative indices; first is face "
-                             f"{bad[0]} {f[bad[0]].tolist()}")
-        if fmax >= len(v):
-            bad = np.flatnonzero((f >= len(v)).any(axis=1))
-            raise ValueError(f"faces: {len(bad)} faces index past the {len(v)} vertices; "
-                             f"first is face {bad[0]} {f[bad[0]].tolist()}")
+        _check_indices(f, len(v))
     with np.errstate(over="ignore"):
         v32 = v.astype(np.float32)      # overflow to inf is reported below
     if len(f):
@@ -131,4 +145,12 @@ def _validate(vertices, faces):
                 what = "overflows float32 or is NaN/Inf" if np.isfinite(v).all() else "is NaN or Inf"
                 raise ValueError(f"vertices: {len(bad)} faces use a vertex that {what}; first is "
                                  f"face {bad[0]} {f[bad[0]].tolist()}")
-    return np.ascontiguousarray(v32), np.ascontiguousarray(f.astype(np.uint32))
+    return frozen(np.ascontiguousarray(v32)), frozen(np.ascontiguousarray(f.astype(np.uint32)))
+
+
+def frozen(a: np.ndarray) -> np.ndarray:
+    """`a` (the mesh's own copy) made read-only: a tree is built for these positions,
+    so changing them in place would leave its boxes and triangles stale (refit()
+    takes the new positions instead)."""
+    a.flags.writeable = False
+    return a

@@ -28,7 +28,7 @@ import pyopencl as cl
 
 from .device import Timer
 from .geometry import tri8_bytes
-from .mesh import Mesh, _validate
+from .mesh import Mesh, _validate, frozen
 
 LOCAL = 64
 RUN_LOCAL = 256        # the one work-group of refit_inner_run
@@ -168,13 +168,8 @@ def check_vertices(mesh: Mesh, vertices, used=None) -> np.ndarray:
     """New positions for `mesh`'s faces as a fresh float32 (V, 3) array; ValueError (the
     BVH untouched) for a wrong shape or count, a non-numeric dtype, or NaN/Inf in a
     vertex that a face uses (bvhcl.mesh's checks and messages)."""
-    v = np.asarray(vertices)
+    v = check_vertex_shape(mesh, vertices)
     V = len(mesh.vertices)
-    if v.dtype == object or not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
-        raise ValueError(f"vertices: expected a float array, got dtype {v.dtype}")
-    if v.shape != (V, 3):
-        raise ValueError(f"vertices: expected shape ({V}, 3) (the mesh's vertex count; refit "
-                         f"keeps the faces), got {v.shape}")
     v32 = _aligned_empty((V, 3))                # never alias the caller's array
     with np.errstate(over="ignore"):            # overflow to Inf is reported below
         v32[...] = v
@@ -187,6 +182,19 @@ def check_vertices(mesh: Mesh, vertices, used=None) -> np.ndarray:
             _validate(v, mesh.faces)        # raises with the mesh module's message
             raise ValueError("vertices: NaN or Inf in a vertex that a face uses")
     return v32
+
+
+def check_vertex_shape(mesh: Mesh, vertices) -> np.ndarray:
+    """np.asarray(vertices) if it has a numeric dtype and the mesh's (V, 3) shape (what
+    check_vertices checks without reading the values), else ValueError."""
+    v = np.asarray(vertices)
+    V = len(mesh.vertices)
+    if v.dtype == object or not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
+        raise ValueError(f"vertices: expected a float array, got dtype {v.dtype}")
+    if v.shape != (V, 3):
+        raise ValueError(f"vertices: expected shape ({V}, 3) (the mesh's vertex count; refit "
+                         f"keeps the faces), got {v.shape}")
+    return v
 
 
 def _aligned_empty(shape, align=4096):
@@ -234,7 +242,7 @@ def _same_positions(a: np.ndarray, b: np.ndarray, head: int = 1 << 14) -> bool:
 def _with_vertices(mesh: Mesh, v32: np.ndarray) -> Mesh:
     """A Mesh sharing `mesh`'s (already validated) faces, without re-checking them."""
     m = Mesh.__new__(Mesh)
-    m.vertices, m.faces = v32, mesh.faces
+    m.vertices, m.faces = frozen(v32), mesh.faces
     return m
 
 
@@ -247,7 +255,7 @@ def refit(bvh, vertices, changed=None):
     changed: None (refit everything), or the faces whose vertices moved (indices or a
     bool mask over faces): only the leaves holding them and their ancestors are
     recomputed; faces not listed must keep their positions. An empty `changed` returns
-    at once and leaves the BVH as it is; so does a frame whose vertices equal the current
+    at once and leaves the BVH as it is (vertices' shape checked, its values not read); so does a frame whose vertices equal the current
     ones (one comparison pass, no kernels). Bad input raises ValueError before anything is
     touched. Returns the BVH; per-stage device seconds of the last refit are in
     ``bvh._refit_state.last_seconds``."""
@@ -255,6 +263,7 @@ def refit(bvh, vertices, changed=None):
     F = mesh.n_faces
     faces_changed = None if changed is None else check_changed(changed, F)
     if faces_changed is not None and len(faces_changed) == 0:
+        check_vertex_shape(mesh, vertices)          # its values are not read
         return bvh                                  # nothing moved: touch nothing
     if F == 0:
         bvh.mesh = _with_vertices(mesh, check_vertices(mesh, vertices))
@@ -277,8 +286,8 @@ def refit(bvh, vertices, changed=None):
         # the one-launch walk (same bytes as the level path; faces not listed keep their
         # positions) beats listing the ancestors on the host
         dev.run(ks["refit_walk"], len(st.leaves), leaves_buf, len(st.leaves), vbuf, faces_buf,
-                st.parent_buf, st.visits_buf, nodes_buf, tris_buf, local=LOCAL, timer=timer,
-                stage="walk")
+                st.parent_buf, st.visits_buf, nodes_buf, tris_buf, float(bvh.tri_scale),
+                local=LOCAL, timer=timer, stage="walk")
     else:
         dirty = _mark_ancestors(st.parent, st.leaf_of_slot[st.slot_of_face[faces_changed]],
                                 st.n_nodes, st.scratch())
@@ -290,7 +299,8 @@ def refit(bvh, vertices, changed=None):
         packed, plan = _pack(order, _plan(_levels(st.depth[inner]), offset=len(leaves)))
         list_buf = dev.upload(packed)
         dev.run(ks["refit_leaves"], len(leaves), list_buf, 0, len(leaves), vbuf, faces_buf,
-                nodes_buf, tris_buf, local=LOCAL, timer=timer, stage="leaves")
+                nodes_buf, tris_buf, float(bvh.tri_scale), local=LOCAL, timer=timer,
+                stage="leaves")
         _run_inner(dev, ks, plan, list_buf, nodes_buf, timer)
     bvh._nodes_updated_on_device()       # read back only when someone looks (synced.py)
     bvh.mesh = _with_vertices(mesh, v32)
@@ -388,6 +398,7 @@ def refit_wide(wide, vertices, changed=None):
     F = mesh.n_faces
     faces_changed = None if changed is None else check_changed(changed, F)
     if faces_changed is not None and len(faces_changed) == 0:
+        check_vertex_shape(mesh, vertices)
         return wide
     if F == 0:
         wide.mesh = _with_vertices(mesh, check_vertices(mesh, vertices))
@@ -409,7 +420,7 @@ def refit_wide(wide, vertices, changed=None):
     if faces_changed is None:
         for begin, n in st.levels:
             dev.run(k, n, order_buf, begin, n, vbuf, faces_buf, nodes_buf, tris_buf,
-                    local=LOCAL, timer=timer, stage="refit")
+                    float(wide.tri_scale), local=LOCAL, timer=timer, stage="refit")
     else:
         dirty = _mark_ancestors(st.parent, st.owner_of_slot[st.slot_of_face[faces_changed]],
                                 st.n_nodes, st.scratch())
@@ -417,7 +428,7 @@ def refit_wide(wide, vertices, changed=None):
         list_buf = dev.upload(order.astype(np.uint32))
         for begin, n in _levels(st.depth[order]):
             dev.run(k, n, list_buf, begin, n, vbuf, faces_buf, nodes_buf, tris_buf,
-                    local=LOCAL, timer=timer, stage="refit")
+                    float(wide.tri_scale), local=LOCAL, timer=timer, stage="refit")
     wide._nodes_updated_on_device()      # read back only when someone looks (synced.py)
     wide.mesh = _with_vertices(mesh, v32)
     st.last_seconds = timer.seconds()

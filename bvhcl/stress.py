@@ -659,8 +659,9 @@ def main(argv=None) -> int:
     p.add_argument("--small", action="store_true", help="test-sized scenes")
     p.add_argument("--cases", default=None, help="comma-separated case names (default all)")
     p.add_argument("--methods", default=None, help="comma-separated builders (default all)")
-    p.add_argument("--rays", type=int, default=20_000, help="agreement rays per case")
-    p.add_argument("--watertight-rays", type=int, default=10_000_000,
+    from .cli import positive_int
+    p.add_argument("--rays", type=positive_int, default=20_000, help="agreement rays per case")
+    p.add_argument("--watertight-rays", type=positive_int, default=10_000_000,
                    help="watertight rays in total, split over the closed cases")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None)
@@ -674,6 +675,10 @@ def main(argv=None) -> int:
                     + ", ".join(c.name for c in all_cases))
         all_cases = [c for c in all_cases if c.name in want]
     methods = a.methods.split(",") if a.methods else bvhcl.methods()
+    unknown = set(methods) - set(bvhcl.methods())
+    if unknown:
+        p.error(f"unknown method(s) {', '.join(sorted(unknown))}; have "
+                + ", ".join(bvhcl.methods()))
     n_closed = max(1, sum(c.closed for c in all_cases))
     per_case_wt = max(1000, a.watertight_rays // n_closed)
     rows = []

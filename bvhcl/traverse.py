@@ -8,6 +8,7 @@ import numpy as np
 from .device import Device
 
 STACK_SIZES = (32, 64, 128, 256)   # few sizes: each one is a separate compiled program
+MAX_DEPTH = STACK_SIZES[-1] - 1    # the deepest tree traversal takes (stack_size)
 LOCAL_SIZE = 64
 
 
@@ -31,8 +32,8 @@ def stack_size(depth: int) -> int:
 
 def check_rays(origins, directions, tmin, tmax, finite=True):
     """float32 (n, 3) arrays and per-ray or scalar limits; ValueError naming what's wrong.
-    A zero-length direction (all components zero, or subnormal, which the device flushes
-    to zero) is not an error: that ray misses. tmin may be negative (hits behind the
+    A zero-length direction (all components zero or subnormal: kernels/ray.h
+    ray_dir_zero, on every device) is not an error: that ray misses. tmin may be negative (hits behind the
     origin); tmin >= tmax makes the ray miss. finite=False leaves the NaN / Inf check of
     origins and directions to the caller: the trace kernels flag such rays themselves
     (raise_bad_rays), which saves a host pass over the rays (~0.4 ms per 262k)."""
@@ -66,15 +67,25 @@ def check_rays(origins, directions, tmin, tmax, finite=True):
         if a.ndim == 0:
             if np.isnan(a):
                 raise ValueError(f"{name}: is NaN")
-            lims.append((None, float(a)))
+            lims.append((None, float(_ceil_float32(a))))
             continue
         if a.shape != (n,):
             raise ValueError(f"{name}: expected a scalar or shape ({n},), got {a.shape}")
         if np.isnan(a).any():
             raise ValueError(f"{name}: {int(np.isnan(a).sum())} values are NaN; first is ray "
                              f"{int(np.flatnonzero(np.isnan(a))[0])}")
-        lims.append((np.ascontiguousarray(a, dtype=np.float32), 0.0))
+        lims.append((np.ascontiguousarray(_ceil_float32(a)), 0.0))
     return o, d, lims[0], lims[1]
+
+
+def _ceil_float32(a: np.ndarray) -> np.ndarray:
+    """The least float32 >= each value: for a float32 t, t >= x and t < x hold exactly
+    when they hold against it, so float64 limits keep tmin <= t < tmax (rounded to
+    nearest, tmin = 4 + 1e-9 still let a hit at t = 4 through, and tmax = 4 + 1e-9 lost it)."""
+    with np.errstate(over="ignore"):
+        f = a.astype(np.float32)
+    low = f.astype(np.float64) < a
+    return np.where(low, np.nextafter(f, np.float32(np.inf)), f).astype(np.float32)
 
 
 def raise_bad_rays(o, d):
@@ -114,8 +125,9 @@ def miss_results(n: int, any_hit: bool, count_steps: bool):
             np.zeros((n, 2), np.uint32) if count_steps else None)
 
 
-def trace(dev: Device, nodes_buf, n_nodes: int, tris_buf, prims_buf, depth: int, origins,
-          directions, tmin, tmax, any_hit=False, want_uv=True, count_steps=False):
+def trace(dev: Device, nodes_buf, n_nodes: int, tris_buf, tri_scale: float, prims_buf,
+          depth: int, origins, directions, tmin, tmax, any_hit=False, want_uv=True,
+          count_steps=False):
     o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax,
                                                           finite=False)
     n = len(o)
@@ -126,8 +138,8 @@ def trace(dev: Device, nodes_buf, n_nodes: int, tris_buf, prims_buf, depth: int,
     k = dev.kernels("traverse.cl", **defines)["trace"]
     ob, db, tmin_b, tmax_b = ray_buffers(dev, o, d, tmin_a, tmax_a)
     out = result_buffers(dev, n, count_steps)
-    dev.run(k, n, nodes_buf, n_nodes, tris_buf, prims_buf, ob, db, n, tmin_b, tmax_b,
-            float(tmin_s), float(tmax_s), *out[1], local=LOCAL_SIZE)
+    dev.run(k, n, nodes_buf, n_nodes, tris_buf, float(tri_scale), prims_buf, ob, db, n, tmin_b,
+            tmax_b, float(tmin_s), float(tmax_s), *out[1], local=LOCAL_SIZE)
     return read_results(dev, out, n, "traversal", o, d)
 
 

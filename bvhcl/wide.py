@@ -13,7 +13,6 @@ Collapse methods:
 Both keep prim_ids and the leaf-ordered triangles of the binary tree."""
 from __future__ import annotations
 
-import json
 import pathlib
 
 import numpy as np
@@ -21,7 +20,7 @@ import numpy as np
 from .builders import LeafPolicy
 from .cost import CostModel, box_areas
 from .device import Timer, get_device
-from .geometry import tri8_bytes, tri_blocks
+from .geometry import tri8_bytes, tri_blocks, tri_scale
 from .mesh import Mesh
 from .synced import DeviceSyncedNodes
 from .prims import exclusive_scan
@@ -113,7 +112,8 @@ def collapse(bvh, width: int = 8, method: str = "sah", device=None) -> "WideBVH"
     nodes = dev.read(wide, dt, base)
     timings = timer.seconds()
     out = WideBVH(bvh.mesh, nodes, bvh.prim_ids, W, levels - 1, method, bvh.method, bvh.cost,
-                  bvh.policy, timings=timings, device=dev, buffers=(wide, tb, pb))
+                  bvh.policy, timings=timings, device=dev, buffers=(wide, tb, pb),
+                  tri_scale=bvh.tri_scale)
     st = getattr(bvh, "_refit_state", None)
     if st is not None:       # tb is shared now: the binary tree's next refit copies it first
         st.tris_buf = None
@@ -128,9 +128,12 @@ class WideBVH(DeviceSyncedNodes):
 
     def __init__(self, mesh: Mesh, nodes, prim_ids, width: int, depth: int, method: str,
                  source_method: str, cost: CostModel, policy: LeafPolicy, timings=None,
-                 device=None, buffers=None):
+                 device=None, buffers=None, tri_scale=None):
         self.mesh = mesh
         self.nodes = nodes
+        # the device triangles' units, as BVH.tri_scale (a collapse shares the binary
+        # tree's triangles, and its scale)
+        self.tri_scale = wide_tri_scale(nodes) if tri_scale is None else tri_scale
         self.prim_ids = prim_ids
         self.width = int(width)
         self.depth = int(depth)
@@ -152,7 +155,7 @@ class WideBVH(DeviceSyncedNodes):
         dev = get_device(device) if device is not None else (self._device or get_device())
         if self._buffers is None or dev is not self._device:
             self._buffers = (dev.to_device(self.nodes),
-                             dev.to_device(tri_blocks(self._leaf_triangles())),
+                             dev.to_device(tri_blocks(self._leaf_triangles(), self.tri_scale)),
                              dev.to_device(self.prim_ids))
             self._device = dev
         return dev, self._buffers
@@ -169,8 +172,8 @@ class WideBVH(DeviceSyncedNodes):
         tested)."""
         dev, bufs = self._device_buffers(device)
         ks = []
-        t, prim, u, v, steps = trace_wide(dev, bufs, self.n_nodes, self.width, self.depth,
-                                          origins, directions, tmin, tmax, want_uv=uv,
+        t, prim, u, v, steps = trace_wide(dev, bufs, self.tri_scale, self.n_nodes, self.width,
+                                          self.depth, origins, directions, tmin, tmax, want_uv=uv,
                                           count_steps=return_steps, local=local_size,
                                           kernel_seconds=ks)
         self.last_kernel_seconds = ks[0] if ks else 0.0
@@ -181,8 +184,8 @@ class WideBVH(DeviceSyncedNodes):
         """True where any triangle is hit with tmin <= t < tmax (stops at the first)."""
         dev, bufs = self._device_buffers(device)
         ks = []
-        _, hit, _, _, _ = trace_wide(dev, bufs, self.n_nodes, self.width, self.depth,
-                                     origins, directions, tmin, tmax, any_hit=True,
+        _, hit, _, _, _ = trace_wide(dev, bufs, self.tri_scale, self.n_nodes, self.width,
+                                     self.depth, origins, directions, tmin, tmax, any_hit=True,
                                      local=local_size, kernel_seconds=ks)
         self.last_kernel_seconds = ks[0] if ks else 0.0
         return hit.astype(bool)
@@ -255,9 +258,9 @@ class WideBVH(DeviceSyncedNodes):
                 "traversal_cost": self.cost.traversal_cost,
                 "intersection_cost": self.cost.intersection_cost,
                 "leaf_size": self.policy.leaf_size, "max_leaf_size": self.policy.max_leaf_size}
-        with open(path, "wb") as f:
-            np.savez(f, meta=np.array(json.dumps(meta)), nodes=self.nodes, prim_ids=self.prim_ids,
-                     vertices=self.mesh.vertices, faces=self.mesh.faces)
+        from .bvh import save_npz
+        save_npz(path, meta, nodes=self.nodes, prim_ids=self.prim_ids,
+                 vertices=self.mesh.vertices, faces=self.mesh.faces)
 
 
 def load_wide(path, device=None, data=None) -> WideBVH:
@@ -280,6 +283,20 @@ def load_wide(path, device=None, data=None) -> WideBVH:
         int(meta["depth"]), meta["method"], meta.get("source_method", "?"),
         *cost_and_policy(meta), device=get_device(device) if device is not None else None),
         wide_depths, "wide ")
+
+
+def wide_tri_scale(nodes) -> float:
+    """geometry.tri_scale of a wide tree's root box (the union of the root's slots):
+    the binary root's box, which a collapse keeps exactly."""
+    if len(nodes) == 0:
+        return 1.0
+    root = nodes[0]
+    used = (root["count"] > 0) | (root["child"] != INVALID)
+    if not used.any():
+        return 1.0
+    lo = [root[f"lo_{a}"][used].min() for a in "xyz"]
+    hi = [root[f"hi_{a}"][used].max() for a in "xyz"]
+    return tri_scale(np.array(lo), np.array(hi))
 
 
 # --- checks ------------------------------------------------------------------------
@@ -376,9 +393,9 @@ def stack_size(width: int, depth: int) -> int:
     raise ValueError(f"wide tree depth {depth} needs a traversal stack of {need} > {STACK_SIZES[-1]}")
 
 
-def trace_wide(dev, bufs, n_nodes: int, width: int, depth: int, origins, directions, tmin,
-               tmax, any_hit=False, want_uv=True, count_steps=False, local=LOCAL_SIZE,
-               kernel_seconds=None):
+def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int, origins,
+               directions, tmin, tmax, any_hit=False, want_uv=True, count_steps=False,
+               local=LOCAL_SIZE, kernel_seconds=None):
     nodes_buf, tri8_buf, prims_buf = bufs
     o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax,
                                                           finite=False)
@@ -391,8 +408,8 @@ def trace_wide(dev, bufs, n_nodes: int, width: int, depth: int, origins, directi
     k = dev.kernels("traverse_wide.cl", **defines)["trace_wide"]
     ob, db, tmin_b, tmax_b = ray_buffers(dev, o, d, tmin_a, tmax_a)
     out = result_buffers(dev, n, count_steps)
-    ev = dev.run(k, n, nodes_buf, n_nodes, tri8_buf, prims_buf, ob, db, n, tmin_b,
-                 tmax_b, float(tmin_s), float(tmax_s), *out[1], local=local)
+    ev = dev.run(k, n, nodes_buf, n_nodes, tri8_buf, float(tri_scale), prims_buf, ob, db, n,
+                 tmin_b, tmax_b, float(tmin_s), float(tmax_s), *out[1], local=local)
     results = read_results(dev, out, n, "wide traversal", o, d)
     if kernel_seconds is not None:
         kernel_seconds.append((ev.profile.end - ev.profile.start) * 1e-9)

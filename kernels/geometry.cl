@@ -202,3 +202,10 @@ kernel void morton_codes(global const float4 *centroids, uint n, float4 lo, floa
     codes[i] = (morton_t)code;
     ids[i] = i;
 }
+
+/* Rows of tri8 times s (a power of two: bvhcl.geometry.tri_scale), in place. */
+kernel void scale_rows(global float8 *rows, uint n, float s)
+{
+    uint i = get_global_id(0);
+    if (i < n) rows[i] *= s;
+}

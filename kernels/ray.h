@@ -14,8 +14,15 @@
  * box that the ray really enters (Ize 2013; PBRT's gamma bound). */
 #define ROBUST_FAR 1.00000036f
 
+/* The triangle test runs in tri8's units: the tree's tri_scale s (a power of two,
+ * bvhcl.geometry.tri_scale) times the mesh's. Scaling by a power of two is exact, and
+ * U, V, W, det and T all scale by s^2, so t, u, v and every decision come out
+ * bit-identical, except where the products of unscaled coordinates overflowed or
+ * vanished: a scene beyond ~1e19 or below ~1e-19 units, where every ray missed.
+ * torg = s * origin and sz = 1 / (s * d_kz); sx, sy are ratios and do not change. */
 typedef struct {
-    float3 org, inv;
+    float3 org, inv;      /* box tests (mesh units) */
+    float3 torg;          /* triangle tests (tri8 units) */
     int3 neg;             /* direction component < 0: slabs swap near and far planes */
     int kx, ky, kz;       /* watertight test: kz = dominant axis */
     float sx, sy, sz;     /* shear constants */
@@ -23,11 +30,12 @@ typedef struct {
 
 inline float comp(float3 v, int k) { return k == 0 ? v.x : (k == 1 ? v.y : v.z); }
 
-inline Ray ray_setup(float3 o, float3 d)
+inline Ray ray_setup(float3 o, float3 d, float tri_scale)
 {
     Ray r;
     d = d + (float3)(0.0f);          /* -0 -> +0: zero components get inv = +inf */
     r.org = o;
+    r.torg = o * tri_scale;
     r.inv = (float3)(1.0f) / d;
     r.neg = d < (float3)(0.0f);      /* operators: isless and fabs are out-of-line calls */
     float3 ad = r.neg ? -d : d;
@@ -38,12 +46,21 @@ inline Ray ray_setup(float3 o, float3 d)
     if (dz < 0.0f) { int t = r.kx; r.kx = r.ky; r.ky = t; }
     r.sx = comp(d, r.kx) / dz;
     r.sy = comp(d, r.ky) / dz;
-    r.sz = 1.0f / dz;
+    r.sz = (1.0f / dz) * (1.0f / tri_scale);
     return r;
 }
 
 /* NaN or Inf in a ray's origin or direction (x - x is NaN for both; operators, as
  * isfinite is an out-of-line call on PoCL 3.0; kernels build without fast-math). */
+/* Every component zero or subnormal: the ray misses (check_rays' rule). Devices that
+ * keep subnormals would otherwise divide by them: 1 / 1e-40 is inf, and the watertight
+ * test's shear turned such a ray's hit into t = NaN. By the exponent bits, as a
+ * flush-to-zero device would compare them with zero. */
+inline bool ray_dir_zero(float3 d)
+{
+    return ((as_uint(d.x) | as_uint(d.y) | as_uint(d.z)) & 0x7F800000u) == 0u;
+}
+
 inline bool ray_not_finite(float3 o, float3 d)
 {
     float3 a = o - o, b = d - d;
@@ -79,7 +96,7 @@ inline bool box_hit(global const float4 *nodes4, uint node, const Ray *r, float 
 ALWAYS_INLINE bool tri_hit(global const float *tri8, uint k, const Ray *r, float tmin, float tmax,
                     float *t_out, float *u_out, float *v_out)
 {
-    float ox = comp(r->org, r->kx), oy = comp(r->org, r->ky), oz = comp(r->org, r->kz);
+    float ox = comp(r->torg, r->kx), oy = comp(r->torg, r->ky), oz = comp(r->torg, r->kz);
     float Az = tri8[tri8_at(k, 0, r->kz)] - oz, Bz = tri8[tri8_at(k, 1, r->kz)] - oz;
     float Cz = tri8[tri8_at(k, 2, r->kz)] - oz;
     float Ax = (tri8[tri8_at(k, 0, r->kx)] - ox) - r->sx * Az;
@@ -122,15 +139,17 @@ ALWAYS_INLINE bool tri_hit(global const float *tri8, uint k, const Ray *r, float
  * double the float inputs' differences and the plane normal are exact or nearly, so t
  * comes out correctly rounded but for extreme cases. Which triangle is hit is still
  * the watertight test's decision, so the result is kept inside [tmin, tmax). */
-inline float refine_t(global const float *tri8, uint k, float3 o, float3 d, float tmin,
-                      float tmax, float t)
+inline float refine_t(global const float *tri8, float tri_scale, uint k, float3 o, float3 d,
+                      float tmin, float tmax, float t)
 {
-    double ax = (double)tri8[tri8_at(k, 0, 0)], ay = (double)tri8[tri8_at(k, 0, 1)];
-    double az = (double)tri8[tri8_at(k, 0, 2)];
-    double ux = (double)tri8[tri8_at(k, 1, 0)] - ax, uy = (double)tri8[tri8_at(k, 1, 1)] - ay;
-    double uz = (double)tri8[tri8_at(k, 1, 2)] - az;
-    double vx = (double)tri8[tri8_at(k, 2, 0)] - ax, vy = (double)tri8[tri8_at(k, 2, 1)] - ay;
-    double vz = (double)tri8[tri8_at(k, 2, 2)] - az;
+    /* tri8's corners back in mesh units: dividing by a power of two is exact in double */
+    double is = 1.0 / (double)tri_scale;
+    double ax = tri8[tri8_at(k, 0, 0)] * is, ay = tri8[tri8_at(k, 0, 1)] * is;
+    double az = tri8[tri8_at(k, 0, 2)] * is;
+    double ux = tri8[tri8_at(k, 1, 0)] * is - ax, uy = tri8[tri8_at(k, 1, 1)] * is - ay;
+    double uz = tri8[tri8_at(k, 1, 2)] * is - az;
+    double vx = tri8[tri8_at(k, 2, 0)] * is - ax, vy = tri8[tri8_at(k, 2, 1)] * is - ay;
+    double vz = tri8[tri8_at(k, 2, 2)] * is - az;
     double nx = uy * vz - uz * vy, ny = uz * vx - ux * vz, nz = ux * vy - uy * vx;
     double den = nx * (double)d.x + ny * (double)d.y + nz * (double)d.z;
     double num = nx * (ax - (double)o.x) + ny * (ay - (double)o.y) + nz * (az - (double)o.z);
@@ -149,14 +168,14 @@ inline float refine_t(global const float *tri8, uint k, float3 o, float3 d, floa
 /* Both traversals' closest hit t after the loop: refine_t's where it applies (fp64,
  * closest hit), the loop's otherwise. Ray i is reloaded here: kept live through the
  * traversal loop, it cost registers. */
-inline float final_t(global const float *tri8, int best_k, float best,
+inline float final_t(global const float *tri8, float tri_scale, int best_k, float best,
                      global const float *origins, global const float *directions, uint i,
                      global const float *tmin_arr, global const float *tmax_arr,
                      float tmin_s, float tmax_s)
 {
 #if defined(HAVE_FP64) && !defined(ANY_HIT)
     if (best_k >= 0)
-        return refine_t(tri8, (uint)best_k, load_point(origins, i).xyz,
+        return refine_t(tri8, tri_scale, (uint)best_k, load_point(origins, i).xyz,
                         load_point(directions, i).xyz, tmin_arr ? tmin_arr[i] : tmin_s,
                         tmax_arr ? tmax_arr[i] : tmax_s, best);
 #endif

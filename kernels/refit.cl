@@ -39,44 +39,47 @@ inline void refit_inner_node(global float4 *n4, uint k)
 }
 
 /* The face in slot s (slot_faces = faces in leaf order): corners into slot s of tri8
- * (bvh.h's layout, gather_triangles', which traversal reads) and into the running box. */
+ * (bvh.h's layout, gather_triangles', which traversal reads; in its units, times the
+ * tree's tri_scale) and into the running box (mesh units). */
 inline void gather_slot(uint s, global const float *vertices, global const uint *slot_faces,
-                        global float *tri8, float4 *lo, float4 *hi)
+                        float ts, global float *tri8, float4 *lo, float4 *hi)
 {
     uint3 f = load_face(slot_faces, s);
     float4 a = load_point(vertices, f.x), b = load_point(vertices, f.y), c = load_point(vertices, f.z);
+    *lo = vmin4(*lo, vmin4(vmin4(a, b), c));
+    *hi = vmax4(*hi, vmax4(vmax4(a, b), c));
+    a *= ts; b *= ts; c *= ts;
     global float *t8 = tri8 + tri8_at(s, 0, 0);
     t8[0] = a.x; t8[8] = a.y; t8[16] = a.z;
     t8[24] = b.x; t8[32] = b.y; t8[40] = b.z;
     t8[48] = c.x; t8[56] = c.y; t8[64] = c.z;
-    *lo = vmin4(*lo, vmin4(vmin4(a, b), c));
-    *hi = vmax4(*hi, vmax4(vmax4(a, b), c));
 }
 
 /* The box of the leaf holding slots [first, first + count), regathering their
  * triangles. */
 inline void leaf_box(uint first, uint count, global const float *vertices,
-                     global const uint *slot_faces, global float *tri8, float4 *lo, float4 *hi)
+                     global const uint *slot_faces, float ts, global float *tri8, float4 *lo,
+                     float4 *hi)
 {
     *lo = (float4)(INFINITY);
     *hi = (float4)(-INFINITY);
     for (uint j = 0; j < LEAF_UNROLL; ++j)
-        if (j < count) gather_slot(first + j, vertices, slot_faces, tri8, lo, hi);
+        if (j < count) gather_slot(first + j, vertices, slot_faces, ts, tri8, lo, hi);
     for (uint j = LEAF_UNROLL; j < count; ++j)
-        gather_slot(first + j, vertices, slot_faces, tri8, lo, hi);
+        gather_slot(first + j, vertices, slot_faces, ts, tri8, lo, hi);
 }
 
 /* Leaves list[begin + i]: regather their faces and take the exact min/max of the
  * corners. */
 kernel void refit_leaves(global const uint *list, uint begin, uint n,
                          global const float *vertices, global const uint *slot_faces,
-                         global Node *nodes, global float *tri8)
+                         global Node *nodes, global float *tri8, float tri_scale)
 {
     uint i = get_global_id(0);
     if (i >= n) return;
     uint k = list[begin + i];
     float4 lo, hi;
-    leaf_box(nodes[k].first, nodes[k].count, vertices, slot_faces, tri8, &lo, &hi);
+    leaf_box(nodes[k].first, nodes[k].count, vertices, slot_faces, tri_scale, tri8, &lo, &hi);
     store_box(nodes + k, lo, hi);
 }
 
@@ -88,14 +91,15 @@ kernel void refit_leaves(global const uint *list, uint begin, uint n,
  * all zero before every walk. */
 kernel void refit_walk(global const uint *leaves, uint n, global const float *vertices,
                        global const uint *slot_faces, global const uint *parent,
-                       global uint *visits, global float4 *n4, global float *tri8)
+                       global uint *visits, global float4 *n4, global float *tri8,
+                       float tri_scale)
 {
     uint i = get_global_id(0);
     if (i >= n) return;
     uint k = leaves[i];
     float4 a = handoff_load_float4(n4 + 2 * k), b = handoff_load_float4(n4 + 2 * k + 1);
     float4 lo, hi;
-    leaf_box(as_uint(a.w), as_uint(b.w), vertices, slot_faces, tri8, &lo, &hi);
+    leaf_box(as_uint(a.w), as_uint(b.w), vertices, slot_faces, tri_scale, tri8, &lo, &hi);
     handoff_store_float4(n4 + 2 * k, (float4)(lo.xyz, a.w));
     handoff_store_float4(n4 + 2 * k + 1, (float4)(hi.xyz, b.w));
     for (uint p = parent[k]; p != INVALID_INDEX; p = parent[p]) {
@@ -146,7 +150,7 @@ kernel void refit_inner_run(global const uint *list, uint levels_at, uint n_leve
 
 kernel void refit_wide(global const uint *list, uint begin, uint n,
                        global const float *vertices, global const uint *slot_faces,
-                       global float *wnodes, global float *tri8)
+                       global float *wnodes, global float *tri8, float tri_scale)
 {
     uint i = get_global_id(0);
     if (i >= n) return;
@@ -159,7 +163,7 @@ kernel void refit_wide(global const uint *list, uint begin, uint n,
         float4 lo = (float4)(INFINITY), hi = (float4)(-INFINITY);
         if (cnt > 0) {
             for (uint s = c; s < c + cnt; ++s)
-                gather_slot(s, vertices, slot_faces, tri8, &lo, &hi);
+                gather_slot(s, vertices, slot_faces, tri_scale, tri8, &lo, &hi);
         } else {
             global const float *cn = wnodes + (size_t)c * WORDS;
             global const uint *cc = (global const uint *)(cn + 6 * WIDTH);

@@ -51,7 +51,7 @@ ALWAYS_INLINE uint children_hit(global const float4 *nodes4, uint first, const R
 }
 
 kernel void trace(global const float4 *nodes4, uint n_nodes, global const float8 *tri8,
-                  global const uint *prim_ids, global const float *origins,
+                  float tri_scale, global const uint *prim_ids, global const float *origins,
                   global const float *directions, uint n_rays, global const float *tmin_arr,
                   global const float *tmax_arr, float tmin_s, float tmax_s,
                   global float *out, global uint *out_steps)
@@ -62,7 +62,7 @@ kernel void trace(global const float4 *nodes4, uint n_nodes, global const float8
     float3 d = load_point(directions, i).xyz;
     float tmin = tmin_arr ? tmin_arr[i] : tmin_s;
     float best = tmax_arr ? tmax_arr[i] : tmax_s;
-    Ray ray = ray_setup(o, d);
+    Ray ray = ray_setup(o, d, tri_scale);
     Ray2 ray2 = ray2_setup(&ray);
     int best_k = -1;
     float bu = 0.0f, bv = 0.0f;
@@ -72,7 +72,7 @@ kernel void trace(global const float4 *nodes4, uint n_nodes, global const float8
     uint sp = 0;
     float tn;
     bool overflow = false;
-    bool zero_dir = d.x == 0.0f && d.y == 0.0f && d.z == 0.0f;
+    bool zero_dir = ray_dir_zero(d);
     bool bad_ray = ray_not_finite(o, d);
     bool active = !zero_dir && !bad_ray && n_nodes > 0 &&
                   box_hit(nodes4, 0, &ray, tmin, best, &tn);
@@ -113,8 +113,8 @@ kernel void trace(global const float4 *nodes4, uint n_nodes, global const float8
         }
         if (active) fc = (uint2)(as_uint(nodes4[2 * node].w), as_uint(nodes4[2 * node + 1].w));
     }
-    best = final_t((global const float *)tri8, best_k, best, origins, directions, i, tmin_arr,
-                   tmax_arr, tmin_s, tmax_s);
+    best = final_t((global const float *)tri8, tri_scale, best_k, best, origins, directions, i,
+                   tmin_arr, tmax_arr, tmin_s, tmax_s);
     store_result(out, out_steps, i, n_rays, best_k, best, prim_ids, overflow, bad_ray, bu, bv,
                  steps_nodes, steps_tris);
 }

@@ -75,7 +75,7 @@ inline float key_dist(uint k)
 }
 
 kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const float8 *tri8,
-                       global const uint *prim_ids, global const float *origins,
+                       float tri_scale, global const uint *prim_ids, global const float *origins,
                        global const float *directions, uint n_rays,
                        global const float *tmin_arr, global const float *tmax_arr,
                        float tmin_s, float tmax_s, global float *out, global uint *out_steps)
@@ -86,7 +86,7 @@ kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const f
     float3 d = load_point(directions, i).xyz;
     float tmin = tmin_arr ? tmin_arr[i] : tmin_s;
     float best = tmax_arr ? tmax_arr[i] : tmax_s;
-    Ray ray = ray_setup(o, d);
+    Ray ray = ray_setup(o, d, tri_scale);
     int best_k = -1;
     float bu = 0.0f, bv = 0.0f;
     uint steps_nodes = 0, steps_tris = 0;
@@ -102,7 +102,7 @@ kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const f
     floatW ox = (floatW)(ray.org.x), oy = (floatW)(ray.org.y), oz = (floatW)(ray.org.z);
     floatW ix = (floatW)(ray.inv.x), iy = (floatW)(ray.inv.y), iz = (floatW)(ray.inv.z);
     floatW vtmin = (floatW)(tmin);
-    bool zero_dir = d.x == 0.0f && d.y == 0.0f && d.z == 0.0f;
+    bool zero_dir = ray_dir_zero(d);
     bool bad_ray = ray_not_finite(o, d);
     bool active = !zero_dir && !bad_ray && n_nodes > 0;
     uint node = 0;
@@ -195,8 +195,8 @@ kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const f
             if (stack_t[sp] <= best) { node = stack_node[sp]; active = true; break; }
         }
     }
-    best = final_t((global const float *)tri8, best_k, best, origins, directions, i, tmin_arr,
-                   tmax_arr, tmin_s, tmax_s);
+    best = final_t((global const float *)tri8, tri_scale, best_k, best, origins, directions, i,
+                   tmin_arr, tmax_arr, tmin_s, tmax_s);
     store_result(out, out_steps, i, n_rays, best_k, best, prim_ids, overflow, bad_ray, bu, bv,
                  steps_nodes, steps_tris);
 }

@@ -139,6 +139,7 @@ def test_quantized_experiment_is_conservative_and_traces_the_same():
     k = cl.Program(dev.context, bq._patch(load_source("traverse_wide.cl"))).build(
         options=dev.build_options(defines)).trace_wide
     o, d = rays.random_rays(mesh, 4000, seed=1)
-    got, _ = bq.trace(dev, k, dev.to_device(q), wide.n_nodes, tri8_buf, prims_buf, o, d)
+    got, _ = bq.trace(dev, k, dev.to_device(q), wide.n_nodes, tri8_buf, prims_buf, o, d,
+                      wide.tri_scale)
     want = wide.intersect(o, d)
     assert (got.prim == want.prim).all() and np.array_equal(got.t, want.t)

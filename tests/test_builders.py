@@ -142,3 +142,27 @@ def test_an_unused_far_vertex_does_not_change_the_tree(method, stray):
     assert np.array_equal(with_stray.prim_ids, base.prim_ids)
     assert np.array_equal(with_stray.nodes["count"], base.nodes["count"])
     assert with_stray.stats()["sah"] == pytest.approx(base.stats()["sah"], rel=1e-9)
+
+
+def test_option_errors_after_the_upload_do_not_crash():
+    # a builder checks its options after build() queued the upload kernels, which read
+    # the temporary Mesh's arrays in place on a CPU device: the error used to free them
+    # under the running kernel (a segfault within a few hundred tries)
+    rng = np.random.default_rng(0)
+    tri = (rng.random((20000, 1, 3)) * 10 + rng.random((20000, 3, 3))).astype(np.float32)
+    bad = [("binned_sah", {"bins": 1}), ("lbvh", {"morton_bits": 1}), ("ploc", {"radius": 0})]
+    for _ in range(15):
+        for method, opts in bad:
+            with pytest.raises(ValueError):
+                bvhcl.build(tri, method=method, **opts)
+
+
+@pytest.mark.parametrize("kw, msg", [({"traversal_cost": "x"}, "traversal_cost: expected a number"),
+                                     ({"intersection_cost": True}, "intersection_cost: expected"),
+                                     ({"leaf_size": 2.0}, "leaf_size: expected an integer"),
+                                     ({"max_leaf_size": 100}, "max_leaf_size: expected"),
+                                     ({"method": "lbvh", "morton_bits": 30.0}, "morton_bits"),
+                                     ({"method": "ploc", "morton_bits": 63.0}, "morton_bits")])
+def test_option_types_are_named(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        bvhcl.build(scenes.icosphere(1), **kw)

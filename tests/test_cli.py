@@ -32,3 +32,21 @@ def test_trace_agrees_with_embree():
 def test_bad_method_is_an_error():
     r = run("build", "--method", "nope")
     assert r.returncode != 0 and "invalid choice" in r.stderr
+
+
+def test_bad_input_is_one_error_line(tmp_path):
+    # what the library refuses, and bad counts, end in "bvhcl <cmd>: error: ..." with
+    # status 2, as argparse's own errors do, never in a traceback
+    cases = [(("build", str(tmp_path / "none.obj")), "does not exist"),
+             (("build", str(tmp_path)), "is a directory"),
+             (("build", "--leaf-size", "0"), "leaf_size: expected an integer"),
+             (("build", "--device", "99"), "no such platform:device"),
+             (("build", "--runs", "0"), "expected an integer >= 1"),
+             (("build", "--out", str(tmp_path / "no_dir" / "x.npz")), "cannot write"),
+             (("trace", "--n", "-5"), "expected an integer >= 1"),
+             (("stress", "--small", "--cases", "flat", "--rays", "-1"), "expected an integer >= 1"),
+             (("stress", "--small", "--cases", "flat", "--methods", "nosuch"), "unknown method")]
+    for args, msg in cases:
+        r = run(*args)
+        assert r.returncode == 2, (args, r.stdout, r.stderr)
+        assert msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)

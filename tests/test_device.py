@@ -147,3 +147,12 @@ def test_handoff_paths_build_the_same_tree(method, monkeypatch):
                       b.collapse(8).nodes.tobytes(), b.collapse(4, method="greedy").nodes.tobytes(),
                       b.refit(moved).nodes.tobytes()))
     assert trees[0] == trees[1]
+
+
+@pytest.mark.parametrize("spec, msg", [(99, "index 99 out of range"), (-1, "index -1 out of range"),
+                                       (True, "expected an index"), (1.5, "expected an index"),
+                                       ("7:0", "no such platform:device"),
+                                       ("no such device", "matches no OpenCL device")])
+def test_bad_device_choice_is_a_value_error(spec, msg):
+    with pytest.raises(ValueError, match=msg):
+        bvhcl.get_device(spec)

@@ -49,3 +49,46 @@ def test_refuses_other_files(tmp_path):
     np.savez(broken, **{**z, "nodes": nodes})
     with pytest.raises(ValueError, match="corrupt bvhcl file: node 0"):
         bvhcl.load(broken)
+
+
+def test_numpy_option_values_save_and_load(tmp_path):
+    # build() takes numpy integers as options; they are kept as plain values, which the
+    # JSON metadata needs (save() used to fail halfway and leave an empty file)
+    mesh = scenes.icosphere(2)
+    for method, opts in (("binned_sah", {"bins": np.int32(16)}), ("ploc", {"radius": np.int64(8)}),
+                         ("lbvh", {"morton_bits": np.int64(63)})):
+        bvh = bvhcl.build(mesh, method=method, **opts)
+        assert all(type(v) in (int, float, str, bool) for v in bvh.options.values())
+        bvh.save(tmp_path / "t.npz")
+        assert bvhcl.load(tmp_path / "t.npz").options == bvh.options
+
+
+def test_failed_save_keeps_the_existing_file(tmp_path, monkeypatch):
+    mesh = scenes.icosphere(2)
+    bvh = bvhcl.build(mesh)
+    path = tmp_path / "t.npz"
+    bvh.save(path)
+    before = path.read_bytes()
+
+    def broken(*a, **k):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(np, "savez", broken)
+    with pytest.raises(OSError, match="t.npz: cannot write"):
+        bvh.save(path)
+    monkeypatch.undo()
+    assert path.read_bytes() == before
+    assert list(tmp_path.iterdir()) == [path]          # no temporary file left behind
+    with pytest.raises(OSError, match="cannot write"):
+        bvh.save(tmp_path / "no_such_dir" / "t.npz")
+
+
+def test_load_refuses_a_bad_leaf_policy(tmp_path):
+    bvh = bvhcl.build(scenes.icosphere(2))
+    bvh.save(tmp_path / "t.npz")
+    data = dict(np.load(tmp_path / "t.npz"))
+    meta = json.loads(str(data["meta"]))
+    meta["leaf_size"] = -3
+    data["meta"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / "bad.npz", **data)
+    with pytest.raises(ValueError, match="leaf_size: expected an integer"):
+        bvhcl.load(tmp_path / "bad.npz")

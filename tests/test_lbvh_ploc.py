@@ -302,3 +302,19 @@ def test_builder_bottom_up_equals_finalize(method, scene, monkeypatch):
             w = dev.read(want, np.uint32, (8 if name == "node_box" else 2) * n_raw)
             g = dev.read(got, np.uint32, len(w))
             assert (g == w).all(), (std, name, int(np.flatnonzero(g != w)[0]))
+
+
+def test_ploc_too_deep_to_trace_falls_back():
+    # nested triangles sharing a corner: PLOC merges one per level (depth ~590), deeper
+    # than traversal goes; build() warns and builds with binned SAH instead
+    n, r = 600, 1.02
+    s = r ** np.arange(n)
+    base = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float64)
+    tri = base[None] * s[:, None, None] + np.array([0, 0, 1e-3]) * np.arange(n)[:, None, None]
+    mesh = bvhcl.Mesh.from_triangles(tri)
+    with pytest.warns(RuntimeWarning, match="depth .* exceeds the traversal's limit 255"):
+        bvh = bvhcl.build(mesh, method="ploc")
+    assert bvh.method == "binned_sah" and bvh.depth <= 255
+    bvh.validate()
+    h = bvh.intersect([[0.2, 0.2, 10.0]], [[0, 0, -1.0]])
+    assert h.prim[0] == n - 1 and h.t[0] == pytest.approx(10.0 - 0.599, rel=1e-6)

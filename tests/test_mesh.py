@@ -95,3 +95,38 @@ def test_degenerate_mask():
     assert m.degenerate_mask().tolist() == [False]
     h = bvhcl.build(m).intersect(np.zeros((1, 3)), [[1, 0, 0]])
     assert h.prim[0] == 0 and h.t[0] == 0.0
+
+
+def test_shapes_with_no_columns_are_refused():
+    with pytest.raises(ValueError, match=r"faces: expected shape \(F, 3\), got \(5, 0\)"):
+        bvhcl.Mesh(np.zeros((3, 3)), np.zeros((5, 0), np.int64))
+    with pytest.raises(ValueError, match=r"vertices: expected shape \(V, 3\), got \(3, 0\)"):
+        bvhcl.Mesh(np.zeros((3, 0)), np.zeros((0, 3), np.int64))
+    assert bvhcl.Mesh([], []).n_faces == 0                 # empty inputs stay empty meshes
+
+
+def test_float_face_indices_out_of_range_are_named():
+    # 1e20 as an int64 wraps to a negative number: checked before the cast
+    with pytest.raises(ValueError, match=r"index past the 6 vertices; first is face 1 \[1e\+20"):
+        bvhcl.Mesh(np.zeros((6, 3)), np.array([[0, 1, 2], [1e20, 4, 5]]))
+
+
+def test_vertices_faces_list_and_triangle_list():
+    v, f = np.eye(3), [[0, 1, 2]]
+    assert as_mesh([v, f]).n_faces == 1                    # a ragged [vertices, faces] list
+    tri = [[[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 0, 1], [1, 0, 1], [0, 1, 1]]]
+    assert as_mesh(tri).n_faces == 2                       # an (n, 3, 3) nested list
+
+
+def test_mesh_arrays_are_read_only():
+    # a tree is built for these positions: changing them in place would leave it stale
+    # (refit() of the same array then returned at once as an unchanged frame)
+    mesh = bvhcl.Mesh(np.eye(3), [[0, 1, 2]])
+    with pytest.raises(ValueError, match="read-only"):
+        mesh.vertices += 1
+    with pytest.raises(ValueError, match="read-only"):
+        mesh.faces[0, 0] = 1
+    bvh = bvhcl.build(bvhcl.scenes.icosphere(2))
+    bvh.refit(bvh.mesh.vertices * 2)
+    with pytest.raises(ValueError, match="read-only"):
+        bvh.mesh.vertices[0] = 0

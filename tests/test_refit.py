@@ -452,3 +452,19 @@ def test_launch_plans_agree(small_level, monkeypatch):
     assert "level" in kinds and (small_level == 0) == ("run" not in kinds)
     assert every.nodes.tobytes() == want.nodes.tobytes()
     assert part.nodes.tobytes() == want.nodes.tobytes()
+
+
+def test_dynamic_and_empty_changed_arguments_are_checked():
+    mesh = scenes.icosphere(2)
+    for kw, msg in (({"trace_cost": "x"}, "trace_cost: expected a number"),
+                    ({"max_degradation": "2"}, "max_degradation: expected a number"),
+                    ({"rays_per_frame": True}, "rays_per_frame: expected")):
+        with pytest.raises(ValueError, match=msg):
+            bvhcl.DynamicBVH(mesh, **kw)
+    dyn = bvhcl.DynamicBVH(mesh, policy="rebuild", rays_per_frame=0)
+    with pytest.raises(ValueError, match="changed: 1 face indices out of range"):
+        dyn.update(mesh.vertices, changed=[10**9])       # rebuilds do not use it: still checked
+    bvh = bvhcl.build(mesh)
+    with pytest.raises(ValueError, match="vertices: expected shape"):
+        bvh.refit(np.zeros((2, 2)), changed=[])          # an empty changed reads no values
+    bvh.validate()

@@ -84,8 +84,9 @@ def test_any_hit_stops_at_first_hit():
     bvh = bvhcl.build(mesh)
     o, d = rays.random_rays(mesh, 2000, seed=2)
     dev, (nb, tb, pb) = bvh._device_buffers()
-    _, hit, _, _, any_steps = traverse.trace(dev, nb, len(bvh.nodes), tb, pb, bvh.depth, o, d,
-                                             0.0, np.inf, any_hit=True, count_steps=True)
+    _, hit, _, _, any_steps = traverse.trace(dev, nb, len(bvh.nodes), tb, bvh.tri_scale, pb,
+                                             bvh.depth, o, d, 0.0, np.inf, any_hit=True,
+                                             count_steps=True)
     closest = bvh.intersect(o, d, return_steps=True)
     assert (hit.astype(bool) == (closest.prim >= 0)).all()
     # rays from inside the sphere hit it twice or more in closest-hit terms; any-hit

@@ -5,6 +5,7 @@ import pytest
 import bvhcl
 from bvhcl import rays, scenes
 from bvhcl.reference import EmbreeReference, brute_force, compare_hits
+from bvhcl.refit import changed_faces
 
 METHODS = bvhcl.methods()
 
@@ -175,3 +176,90 @@ def test_subnormal_determinant_is_a_miss_in_every_layout(size):
             assert (h.prim[0] >= 0) == (h.t[0] < tmax) == bool(tree.occluded(o, d, tmax=tmax)[0])
             if h.prim[0] >= 0:
                 assert h.t[0] == pytest.approx(1.0)
+
+
+def test_subnormal_direction_misses_in_every_layout():
+    """A direction whose components are all zero or subnormal is a zero direction
+    (check_rays' rule) on a device that keeps subnormals too: 1 / 1e-40 is inf, and the
+    shear turned such a ray's hit into t = NaN. A tiny normal direction still hits."""
+    mesh = scenes.icosphere(2)
+    bvh = bvhcl.build(mesh)
+    o = np.array([[0, 0, -5.0]] * 4, np.float32)
+    d = np.array([[0, 0, 1e-40], [0, 2e-39, 0], [1e-40, 1e-40, 1e-40], [0, 0, 1e-30]],
+                 np.float32)
+    for tree in (bvh, bvh.collapse(4), bvh.collapse(8)):
+        h = tree.intersect(o, d)
+        assert (h.prim[:3] == -1).all() and np.isinf(h.t[:3]).all()
+        assert h.prim[3] >= 0 and h.t[3] == pytest.approx(brute_force(mesh, o[3:], d[3:]).t[0],
+                                                           rel=1e-6)
+        assert tree.occluded(o, d).tolist() == [False, False, False, True]
+
+
+@pytest.mark.parametrize("scale, unit_dirs", [(1e25, False), (1e-25, False), (1e37, False),
+                                              (1e15, True), (1e-30, True)])
+def test_extreme_scene_scales_trace_like_float64(scale, unit_dirs, tmp_path):
+    """Scenes far beyond 1e19 or below 1e-19 units (and, with unit directions, beyond
+    1e13): the triangle test's products overflowed or vanished in mesh units and every
+    ray missed; the device triangles are now stored times a power of two (tri_scale)
+    and the rays scaled alike, exactly. Every layout, a refit, a partial refit and a
+    saved tree agree with float64 brute force."""
+    base = scenes.icosphere(2)
+    mesh = bvhcl.Mesh(base.vertices.astype(np.float64) * scale, base.faces)
+    rng = np.random.default_rng(11)
+    u = rng.normal(size=(3000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    o = (3 * scale * u).astype(np.float32)            # from 3 radii out, through the sphere
+    d = rng.uniform(-0.5, 0.5, (3000, 3)) - 3 * u
+    d = (d / np.linalg.norm(d, axis=1, keepdims=True) if unit_dirs else scale * d)
+    d = d.astype(np.float32)
+    bvh = bvhcl.build(mesh)
+    assert bvh.tri_scale != 1.0
+    want = brute_force(mesh, o, d)
+    assert (want.prim >= 0).sum() > 1000
+
+    def check(tree, m, want):
+        got = tree.intersect(o, d)
+        cmp = compare_hits(got, want)
+        assert cmp["mismatches"] == 0, cmp
+        assert cmp["max_rel_t_error"] < 1e-6
+        hit = (got.prim >= 0) & (got.prim == want.prim)
+        assert np.allclose(got.u[hit], want.u[hit], atol=1e-4)
+        assert (tree.occluded(o, d) == (want.prim >= 0)).all()
+
+    for tree in (bvh, bvh.collapse(4), bvh.collapse(8, "greedy")):
+        check(tree, mesh, want)
+    bvh.save(tmp_path / "t.npz")
+    check(bvhcl.load(tmp_path / "t.npz"), mesh, want)
+    moved = (mesh.vertices.astype(np.float64) * 1.25).astype(np.float32)
+    want_moved = brute_force(bvhcl.Mesh(moved, mesh.faces), o, d)
+    check(bvh.refit(moved), None, want_moved)
+    wide = bvhcl.build(mesh).collapse(8)
+    check(wide.refit(moved), None, want_moved)
+    part = bvhcl.build(mesh)
+    half = moved.copy()
+    half[: len(half) // 2] = mesh.vertices[: len(half) // 2]
+    part.refit(half, changed=changed_faces(mesh, half))
+    check(part, None, brute_force(bvhcl.Mesh(half, mesh.faces), o, d))
+
+
+def test_ordinary_scenes_keep_unscaled_triangles():
+    assert bvhcl.build(scenes.icosphere(2)).tri_scale == 1.0
+    m = scenes.icosphere(2)
+    assert bvhcl.build(bvhcl.Mesh(m.vertices + np.float32(1e7), m.faces)).tri_scale == 1.0
+
+
+def test_float64_limits_keep_the_half_open_range():
+    # t = 4 exactly; limits a hair above 4 in float64 round to 4 in float32 to nearest,
+    # which let tmin = 4 + 1e-9 through and dropped tmax = 4 + 1e-9: rounded up, the
+    # test tmin <= t < tmax holds as in float64
+    mesh = bvhcl.Mesh([[0, 0, 4], [1, 0, 4], [0, 1, 4]], [[0, 1, 2]])
+    o, d = [[0.25, 0.25, 0]], [[0, 0, 1]]
+    for tree in (bvhcl.build(mesh, leaf_size=1),) + tuple(bvhcl.build(mesh, leaf_size=1).collapse(w)
+                                                          for w in (4, 8)):
+        assert tree.intersect(o, d).t[0] == 4.0
+        assert tree.intersect(o, d, tmin=4 + 1e-9).prim[0] == -1
+        assert tree.intersect(o, d, tmin=np.array([4 + 1e-9])).prim[0] == -1
+        assert tree.intersect(o, d, tmax=4 + 1e-9).prim[0] == 0
+        assert tree.intersect(o, d, tmax=np.array([4 + 1e-9])).prim[0] == 0
+        assert not tree.occluded(o, d, tmin=4 + 1e-9)[0] and tree.occluded(o, d, tmax=4 + 1e-9)[0]
+        assert tree.intersect(o, d, tmin=4.0).prim[0] == 0 and tree.intersect(o, d, tmax=4.0).prim[0] == -1

@@ -8,11 +8,27 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
+
+MAX_LEAF = 64     # the largest leaf_size and max_leaf_size build() accepts
+
 
 @dataclass(frozen=True)
 class LeafPolicy:
     leaf_size: int = 4        # a node of at most this many primitives is always a leaf
     max_leaf_size: int = 8    # cost-based termination never makes a leaf larger than this
+
+    def __post_init__(self):
+        ls, ms = self.leaf_size, self.max_leaf_size
+        if isinstance(ls, (bool, np.bool_)) or not (isinstance(ls, (int, np.integer)) and
+                                                     1 <= ls <= MAX_LEAF):
+            raise ValueError(f"leaf_size: expected an integer in [1, {MAX_LEAF}], got {ls!r}")
+        if isinstance(ms, (bool, np.bool_)) or not (isinstance(ms, (int, np.integer)) and
+                                                     ls <= ms <= MAX_LEAF):
+            raise ValueError(f"max_leaf_size: expected an integer in [leaf_size={ls}, "
+                             f"{MAX_LEAF}], got {ms!r}")
+        object.__setattr__(self, "leaf_size", int(ls))
+        object.__setattr__(self, "max_leaf_size", int(ms))
 
 
 @dataclass

@@ -24,7 +24,8 @@ from . import BottomUp, RawTree, collapse_rule, register
 
 def sorted_morton(geom, bits: int, timer):
     """(sorted codes, primitive ids in Morton order): shared with PLOC."""
-    if isinstance(bits, bool) or bits not in MORTON_BITS:
+    if isinstance(bits, (bool, np.bool_)) or not isinstance(bits, (int, np.integer)) or \
+            bits not in MORTON_BITS:
         raise ValueError(f"morton_bits: expected one of {MORTON_BITS}, got {bits!r}")
     codes, ids = morton_codes(geom.dev, geom, bits, timer, stage="morton")
     return radix_sort(geom.dev, codes, ids, geom.n, key_bits=bits, timer=timer, stage="sort",
