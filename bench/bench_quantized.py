@@ -125,7 +125,8 @@ def bench_mesh(name, runs):
     dev, (nodes_buf, tri8_buf, prims_buf) = wide._device_buffers()
     q, misses = quantize(wide.nodes)
     q_buf = dev.to_device(q)
-    defines = query_defines(False, True, True, WIDTH=8, STACK_SIZE=stack_size(8, wide.depth))
+    defines = query_defines(False, True, True, wide.tri_scale, WIDTH=8,
+                            STACK_SIZE=stack_size(8, wide.depth))
     k_plain = dev.kernels("traverse_wide.cl", **defines)["trace_wide"]
     prog = cl.Program(dev.context, _patch(load_source("traverse_wide.cl")))
     k_quant = prog.build(options=dev.build_options(defines)).trace_wide

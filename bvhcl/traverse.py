@@ -105,10 +105,14 @@ def _as_array(name, x) -> np.ndarray:
         raise ValueError(f"{name}: not a numeric array ({e})") from None
 
 
-def query_defines(any_hit: bool, want_uv: bool, count_steps: bool, **base) -> dict:
+def query_defines(any_hit: bool, want_uv: bool, count_steps: bool, tri_scale: float = 1.0,
+                  **base) -> dict:
     """Compile-time options of a trace kernel: only the outputs the query asks for are
-    compiled in (u, v never for any hit)."""
+    compiled in (u, v never for any hit), and the triangle units' scaling only for a
+    tree that has one (kernels/ray.h TRI_SCALED)."""
     defines = dict(base)
+    if tri_scale != 1.0:
+        defines["TRI_SCALED"] = True
     if any_hit:
         defines["ANY_HIT"] = True
     if want_uv and not any_hit:
@@ -131,7 +135,8 @@ def trace(dev: Device, nodes_buf, n_nodes: int, tris_buf, tri_scale: float, prim
     o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax,
                                                           finite=False)
     n = len(o)
-    defines = query_defines(any_hit, want_uv, count_steps, STACK_SIZE=stack_size(depth))
+    defines = query_defines(any_hit, want_uv, count_steps, tri_scale,
+                            STACK_SIZE=stack_size(depth))
     if n == 0 or n_nodes == 0:
         raise_bad_rays(o, d)
         return miss_results(n, any_hit, count_steps)

@@ -400,7 +400,7 @@ def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int
     o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax,
                                                           finite=False)
     n = len(o)
-    defines = query_defines(any_hit, want_uv, count_steps, WIDTH=width,
+    defines = query_defines(any_hit, want_uv, count_steps, tri_scale, WIDTH=width,
                             STACK_SIZE=stack_size(width, depth))
     if n == 0 or n_nodes == 0:
         raise_bad_rays(o, d)

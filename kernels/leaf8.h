@@ -47,7 +47,8 @@ ALWAYS_INLINE bool leaf_hit(global const float8 *tri8, uint first, uint count, c
                             float tmin, float *best, int *best_k, float *bu, float *bv,
                             uint *n_tested)
 {
-    const float ox = comp(r->torg, r->kx), oy = comp(r->torg, r->ky), oz = comp(r->torg, r->kz);
+    const float3 to = RAY_TORG(r);
+    const float ox = comp(to, r->kx), oy = comp(to, r->ky), oz = comp(to, r->kz);
     const float8 vox = (float8)(ox), voy = (float8)(oy), voz = (float8)(oz);
     const float8 vsx = (float8)(r->sx), vsy = (float8)(r->sy), vsz = (float8)(r->sz);
     const int8 lanes = (int8)(0, 1, 2, 3, 4, 5, 6, 7);

@@ -19,10 +19,19 @@
  * U, V, W, det and T all scale by s^2, so t, u, v and every decision come out
  * bit-identical, except where the products of unscaled coordinates overflowed or
  * vanished: a scene beyond ~1e19 or below ~1e-19 units, where every ray missed.
- * torg = s * origin and sz = 1 / (s * d_kz); sx, sy are ratios and do not change. */
+ * torg = s * origin and sz = 1 / (s * d_kz); sx, sy are ratios and do not change.
+ * Only trees with s != 1 compile this in (TRI_SCALED, bvhcl.traverse): the extra
+ * origin cost the binary traversal 2-4% on ordinary scenes. */
+#ifdef TRI_SCALED
+#define RAY_TORG(r) ((r)->torg)
+#else
+#define RAY_TORG(r) ((r)->org)
+#endif
 typedef struct {
-    float3 org, inv;      /* box tests (mesh units) */
+    float3 org, inv;      /* box tests (mesh units); triangle tests too unless TRI_SCALED */
+#ifdef TRI_SCALED
     float3 torg;          /* triangle tests (tri8 units) */
+#endif
     int3 neg;             /* direction component < 0: slabs swap near and far planes */
     int kx, ky, kz;       /* watertight test: kz = dominant axis */
     float sx, sy, sz;     /* shear constants */
@@ -35,7 +44,9 @@ inline Ray ray_setup(float3 o, float3 d, float tri_scale)
     Ray r;
     d = d + (float3)(0.0f);          /* -0 -> +0: zero components get inv = +inf */
     r.org = o;
+#ifdef TRI_SCALED
     r.torg = o * tri_scale;
+#endif
     r.inv = (float3)(1.0f) / d;
     r.neg = d < (float3)(0.0f);      /* operators: isless and fabs are out-of-line calls */
     float3 ad = r.neg ? -d : d;
@@ -46,7 +57,11 @@ inline Ray ray_setup(float3 o, float3 d, float tri_scale)
     if (dz < 0.0f) { int t = r.kx; r.kx = r.ky; r.ky = t; }
     r.sx = comp(d, r.kx) / dz;
     r.sy = comp(d, r.ky) / dz;
+#ifdef TRI_SCALED
     r.sz = (1.0f / dz) * (1.0f / tri_scale);
+#else
+    r.sz = 1.0f / dz;
+#endif
     return r;
 }
 
@@ -96,7 +111,8 @@ inline bool box_hit(global const float4 *nodes4, uint node, const Ray *r, float 
 ALWAYS_INLINE bool tri_hit(global const float *tri8, uint k, const Ray *r, float tmin, float tmax,
                     float *t_out, float *u_out, float *v_out)
 {
-    float ox = comp(r->torg, r->kx), oy = comp(r->torg, r->ky), oz = comp(r->torg, r->kz);
+    float3 to = RAY_TORG(r);
+    float ox = comp(to, r->kx), oy = comp(to, r->ky), oz = comp(to, r->kz);
     float Az = tri8[tri8_at(k, 0, r->kz)] - oz, Bz = tri8[tri8_at(k, 1, r->kz)] - oz;
     float Cz = tri8[tri8_at(k, 2, r->kz)] - oz;
     float Ax = (tri8[tri8_at(k, 0, r->kx)] - ox) - r->sx * Az;
@@ -143,7 +159,11 @@ inline float refine_t(global const float *tri8, float tri_scale, uint k, float3 
                       float tmin, float tmax, float t)
 {
     /* tri8's corners back in mesh units: dividing by a power of two is exact in double */
+#ifdef TRI_SCALED
     double is = 1.0 / (double)tri_scale;
+#else
+    const double is = 1.0;
+#endif
     double ax = tri8[tri8_at(k, 0, 0)] * is, ay = tri8[tri8_at(k, 0, 1)] * is;
     double az = tri8[tri8_at(k, 0, 2)] * is;
     double ux = tri8[tri8_at(k, 1, 0)] * is - ax, uy = tri8[tri8_at(k, 1, 1)] * is - ay;

@@ -135,7 +135,8 @@ def test_quantized_experiment_is_conservative_and_traces_the_same():
     from bvhcl.traverse import query_defines
     from bvhcl.wide import stack_size
     dev, (_, tri8_buf, prims_buf) = wide._device_buffers()
-    defines = query_defines(False, True, True, WIDTH=8, STACK_SIZE=stack_size(8, wide.depth))
+    defines = query_defines(False, True, True, wide.tri_scale, WIDTH=8,
+                            STACK_SIZE=stack_size(8, wide.depth))
     k = cl.Program(dev.context, bq._patch(load_source("traverse_wide.cl"))).build(
         options=dev.build_options(defines)).trace_wide
     o, d = rays.random_rays(mesh, 4000, seed=1)
