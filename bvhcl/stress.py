@@ -45,8 +45,12 @@ def offset_sphere(offset: float = 1e6, subdivisions: int = 3) -> Mesh:
 
 
 def scaled_sphere(scale: float = 1e-6, subdivisions: int = 3) -> Mesh:
-    """Closed icosphere of radius `scale` at the origin (tiny and huge scales)."""
-    return scenes.icosphere(subdivisions, scale)
+    """Closed icosphere of radius `scale` at the origin (tiny and huge scales; beyond
+    1e+-10 the unit sphere scaled in float64, as trimesh's float32 normalisation fails)."""
+    if 1e-10 < scale < 1e10:
+        return scenes.icosphere(subdivisions, scale)
+    unit = scenes.icosphere(subdivisions)
+    return Mesh(unit.vertices.astype(np.float64) * scale, unit.faces)
 
 
 def mixed_sizes(n: int = 4000, seed: int = 0) -> Mesh:
@@ -194,6 +198,9 @@ def cases(small: bool = False) -> list[Case]:
         Case("offset_1e7", lambda: offset_sphere(1e7, sub), True, True),
         Case("scale_1e-6", lambda: scaled_sphere(1e-6, sub), True),
         Case("scale_1e6", lambda: scaled_sphere(1e6, sub), True),
+        # beyond float32's products: the device triangles get a tri_scale (ray.h)
+        Case("scale_1e-25", lambda: scaled_sphere(1e-25, sub), True),
+        Case("scale_1e25", lambda: scaled_sphere(1e25, sub), True),
         Case("mixed_sizes", lambda: mixed_sizes(1000 if small else 4000)),
         Case("degenerate_mix", lambda: degenerate_mix(sub), True),
         Case("identical", lambda: identical_tris(2000 if small else 10_000)),   # every ray tests them all
