@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import stat
+import tempfile
 import time
 import warnings
 
@@ -61,13 +63,21 @@ class BVH(DeviceSyncedNodes):
     def _device_buffers(self, device=None):
         dev = get_device(device) if device is not None else (self._device or get_device())
         if self._buffers is None or dev is not self._device:
-            tris = self.mesh.vertices[self.mesh.faces[self.prim_ids]] if len(self.prim_ids) else \
-                np.zeros((0, 3, 3), np.float32)
             self._buffers = (dev.to_device(self.nodes),
-                             dev.to_device(tri_blocks(tris, self.tri_scale)),
+                             dev.to_device(tri_blocks(self._leaf_triangles(), self.tri_scale)),
                              dev.to_device(self.prim_ids))
             self._device = dev
+        self._follow_tri_scale(dev)
         return dev, self._buffers
+
+    def _leaf_triangles(self):
+        if len(self.prim_ids) == 0:
+            return np.zeros((0, 3, 3), np.float32)
+        return self.mesh.vertices[self.mesh.faces[self.prim_ids]]
+
+    @staticmethod
+    def _root_tri_scale(root):
+        return root_tri_scale(root)
 
     def _release_device_buffers(self):
         """Drops the tree's device copies (nodes, triangles, prim_ids; they return to the
@@ -168,22 +178,39 @@ class BVH(DeviceSyncedNodes):
                  vertices=self.mesh.vertices, faces=self.mesh.faces)
 
 
+_UMASK = os.umask(0)      # read once: os.umask can only be read by setting it
+os.umask(_UMASK)
+
+
 def save_npz(path, meta: dict, **arrays):
-    """meta (as JSON) and arrays into the .npz `path`, all or nothing: written to a
-    temporary file beside it and renamed over it, so a failure (metadata that is not
-    JSON, a full disk) leaves an existing file as it was."""
+    """meta (as JSON) and arrays into the .npz `path`, all or nothing where it can be: to
+    a unique temporary file beside the file (the target of a symlink) and renamed over
+    it, so a failure (metadata that is not JSON, a full disk) leaves an existing file as
+    it was. In a directory that takes no new files, straight into the file."""
     text = json.dumps(meta)                       # fails before any file is touched
-    path = pathlib.Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    target = pathlib.Path(os.path.realpath(path))
     try:
-        with open(tmp, "wb") as f:
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    except OSError:
+        fd = None
+    if fd is None:
+        try:
+            with open(target, "wb") as f:
+                np.savez(f, meta=np.array(text), **arrays)
+        except OSError as e:
+            raise OSError(e.errno, f"{path}: cannot write ({e.strerror})") from None
+        return
+    try:
+        with os.fdopen(fd, "wb") as f:
             np.savez(f, meta=np.array(text), **arrays)
-        os.replace(tmp, path)
+        # mkstemp's file is private (0600): give it the file's mode, or the usual one
+        os.chmod(tmp, stat.S_IMODE(target.stat().st_mode) if target.exists() else 0o666 & ~_UMASK)
+        os.replace(tmp, target)
     except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise OSError(e.errno, f"{path}: cannot write ({e.strerror})") from None
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise OSError(e.errno, f"{path}: cannot write ({e.strerror}, writing {tmp})") from None
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        pathlib.Path(tmp).unlink(missing_ok=True)
         raise
 
 

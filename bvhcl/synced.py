@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
+from .geometry import tri_blocks
+
 
 class DeviceSyncedNodes:
     """Mixin for BVH and WideBVH (which keep `_device` and `_buffers`, nodes first)."""
@@ -43,5 +45,27 @@ class DeviceSyncedNodes:
         return root
 
     def _nodes_updated_on_device(self):
-        """The device node buffer now holds newer boxes than the host array."""
+        """The device node buffer now holds newer boxes than the host array (and maybe a
+        root box that asks for other triangle units)."""
         self._nodes_stale = True
+        self._units_checked = False
+
+    def _follow_tri_scale(self, dev):
+        """After a refit: if the new root box asks for other triangle units
+        (geometry.tri_scale; a refit writes the triangles in the old ones), the device
+        triangles are rebuilt in the new units from the mesh, so a refitted tree traces as
+        a fresh or a reloaded one does. Rare (a scene crossing 2^+-40 units) and on the
+        host, where the float32 positions give them exactly."""
+        if getattr(self, "_units_checked", True):
+            return
+        self._units_checked = True
+        scale = self._root_tri_scale(self._root_node())
+        if scale == self.tri_scale:
+            return
+        nodes_buf, _, prims_buf = self._buffers
+        tris = dev.to_device(tri_blocks(self._leaf_triangles(), scale))
+        self._buffers = (nodes_buf, tris, prims_buf)
+        self.tri_scale = scale
+        st = getattr(self, "_refit_state", None)
+        if st is not None:
+            st.tris_buf = tris                 # the refit writes into this one now

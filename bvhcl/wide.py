@@ -158,7 +158,12 @@ class WideBVH(DeviceSyncedNodes):
                              dev.to_device(tri_blocks(self._leaf_triangles(), self.tri_scale)),
                              dev.to_device(self.prim_ids))
             self._device = dev
+        self._follow_tri_scale(dev)
         return dev, self._buffers
+
+    @staticmethod
+    def _root_tri_scale(root):
+        return wide_tri_scale(root)
 
     def _leaf_triangles(self):
         if len(self.prim_ids) == 0:

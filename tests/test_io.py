@@ -92,3 +92,29 @@ def test_load_refuses_a_bad_leaf_policy(tmp_path):
     np.savez(tmp_path / "bad.npz", **data)
     with pytest.raises(ValueError, match="leaf_size: expected an integer"):
         bvhcl.load(tmp_path / "bad.npz")
+
+
+def test_save_through_a_symlink_and_from_threads(tmp_path):
+    import threading
+    mesh = scenes.icosphere(2)
+    bvh = bvhcl.build(mesh)
+    real = tmp_path / "real.npz"
+    bvhcl.build(scenes.icosphere(1)).save(real)
+    link = tmp_path / "link.npz"
+    link.symlink_to(real)
+    bvh.save(link)                                  # through the link: the link stays
+    assert link.is_symlink() and bvhcl.load(real).mesh.n_faces == mesh.n_faces
+    errors = []
+
+    def save():
+        try:
+            bvh.save(tmp_path / "same.npz")
+        except Exception as e:                      # noqa: BLE001 (collected for the assert)
+            errors.append(e)
+    threads = [threading.Thread(target=save) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == [] and bvhcl.load(tmp_path / "same.npz").mesh.n_faces == mesh.n_faces
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.npz", "real.npz", "same.npz"]

@@ -263,3 +263,46 @@ def test_float64_limits_keep_the_half_open_range():
         assert tree.intersect(o, d, tmax=np.array([4 + 1e-9])).prim[0] == 0
         assert not tree.occluded(o, d, tmin=4 + 1e-9)[0] and tree.occluded(o, d, tmax=4 + 1e-9)[0]
         assert tree.intersect(o, d, tmin=4.0).prim[0] == 0 and tree.intersect(o, d, tmax=4.0).prim[0] == -1
+
+
+def test_scaled_scene_keeps_small_detail():
+    # one triangle 1e20 away makes the scene huge; the unit sphere beside it must keep
+    # its products normal (scaling the largest coordinate to ~1 lost every hit on it)
+    sph = scenes.icosphere(2)
+    far = 1e20
+    V = np.vstack([sph.vertices, [[far, far, far], [1.5 * far, far, far], [far, 1.5 * far, far]]])
+    F = np.vstack([sph.faces, [[len(sph.vertices), len(sph.vertices) + 1, len(sph.vertices) + 2]]])
+    mesh = bvhcl.Mesh(V.astype(np.float64), F)
+    o, d = rays.random_rays(sph, 2000, seed=5)
+    want = brute_force(mesh, o, d)
+    for method in ("binned_sah", "lbvh"):
+        bvh = bvhcl.build(mesh, method=method)
+        assert bvh.tri_scale < 1.0
+        for tree in (bvh, bvh.collapse(8)):
+            assert compare_hits(tree.intersect(o, d), want)["mismatches"] == 0
+
+
+@pytest.mark.parametrize("start, end", [(1e25, 1.0), (1.0, 1e25), (1e-25, 1.0)])
+def test_triangle_units_follow_refits(start, end, tmp_path):
+    # a refit across 2^+-40 units: the triangles are rebuilt in the new root box's units
+    # at the next query, so the refitted tree answers as its saved copy and a fresh build
+    base = scenes.icosphere(2)
+    mesh = bvhcl.Mesh(base.vertices.astype(np.float64) * start, base.faces)
+    moved = (base.vertices.astype(np.float64) * end).astype(np.float32)
+    rng = np.random.default_rng(3)
+    u = rng.normal(size=(500, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    o = (3 * end * u).astype(np.float32)
+    d = (end * (rng.uniform(-0.5, 0.5, (500, 3)) - 3 * u)).astype(np.float32)
+    want = brute_force(bvhcl.Mesh(moved, base.faces), o, d)
+    assert (want.prim >= 0).sum() > 300
+    trees = [bvhcl.build(mesh), bvhcl.build(mesh).collapse(8), bvhcl.build(mesh)]
+    trees[0].refit(moved)
+    trees[1].refit(moved)
+    trees[2].refit(moved, changed=np.arange(base.n_faces)[::2])
+    trees[2].refit(moved)                            # then the rest
+    for tree in trees:
+        got = tree.intersect(o, d)
+        assert compare_hits(got, want)["mismatches"] == 0, type(tree).__name__
+        tree.save(tmp_path / "t.npz")
+        assert compare_hits(bvhcl.load(tmp_path / "t.npz").intersect(o, d), want)["mismatches"] == 0
