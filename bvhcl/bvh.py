@@ -500,8 +500,11 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
     timings["total"] = sum(timings.values())
     compile_s = dev.compile_seconds - compile0
     timings["wall"] = wall - compile_s
-    return BVH(mesh, fin.nodes, fin.prim_ids, fin.depth, method, opts, cost, policy, timings,
-               compile_s, dev, (fin.nodes_buf, fin.tris_buf, fin.prims_buf), fin.tri_scale)
+    bvh = BVH(mesh, np.empty(fin.n_nodes, NODE_DTYPE), fin.prim_ids, fin.depth, method, opts,
+              cost, policy, timings, compile_s, dev, (fin.nodes_buf, fin.tris_buf, fin.prims_buf),
+              fin.tri_scale)
+    bvh._nodes_stale = True         # the nodes are on the device; read on first access (synced.py)
+    return bvh
 
 
 def _build_auto(mesh, leaf_size, device, options, **common) -> BVH:

@@ -28,7 +28,7 @@ MAX_HEIGHT = 255     # range emit sort keys are 8 bits; traversal stacks stop at
 
 @dataclass
 class Finalized:
-    nodes: np.ndarray
+    n_nodes: int             # the nodes stay on the device (nodes_buf): BVH reads them lazily
     prim_ids: np.ndarray
     nodes_buf: object
     prims_buf: object
@@ -58,15 +58,18 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
     else:
         nodes, n_nodes, prims, depth = _emit_breadth_first(geom, tree, bu, parent, ks, timer)
     tris = gather_triangles(dev, geom, prims, timer)
-    host_nodes = np.empty(n_nodes, NODE_DTYPE)
+    # the nodes are read back only when the host looks at them (bvhcl.synced: 28 MB and
+    # ~6.6 ms for icosphere(8), ~7% of an LBVH build, which a build-and-trace never
+    # needs); the root for the triangles' units, and the leaf order, now. One wait for
+    # both reads (a dropped non-blocking event would wait on its own).
+    root = np.empty(1, NODE_DTYPE)
     host_prims = np.empty(geom.n, np.uint32)
-    # one wait for both reads (a dropped non-blocking event would wait on its own)
-    pending = cl.enqueue_copy(dev.queue, host_nodes, nodes, is_blocking=False)
+    pending = cl.enqueue_copy(dev.queue, root, nodes, is_blocking=False)
     cl.enqueue_copy(dev.queue, host_prims, prims)
     pending.wait()
-    scale = tri_scale(host_nodes["lo"][0], host_nodes["hi"][0]) if n_nodes else 1.0
+    scale = tri_scale(root["lo"][0], root["hi"][0]) if n_nodes else 1.0
     scale_triangles(dev, tris, geom.n, scale, timer)
-    return Finalized(host_nodes, host_prims, nodes, prims, tris, depth, scale)
+    return Finalized(n_nodes, host_prims, nodes, prims, tris, depth, scale)
 
 
 def _emit_range(geom, tree, bu, ks, timer):

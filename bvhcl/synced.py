@@ -1,9 +1,10 @@
 """`nodes` of a tree whose newest copy may be on the device.
 
-A refit (full or partial, binary or wide) updates the boxes where traversal reads them,
-in the tree's device node buffer, and only marks the host array stale; the first read of
-`tree.nodes` copies the buffer back into it (icosphere(8): 28 MB, ~4 ms a frame that an
-animation loop which only traces never pays). An array taken from `nodes` before a refit
+A build leaves the nodes where finalize wrote them, and a refit (full or partial, binary
+or wide) updates the boxes where traversal reads them, in the tree's device node buffer;
+both only mark the host array stale, and the first read of `tree.nodes` copies the
+buffer back into it (icosphere(8): 28 MB, 4-7 ms that a build-and-trace, or an animation
+loop which only traces, never pays). An array taken from `nodes` before a refit
 is brought up to date by that read, not by the refit. Everything that drops or replaces
 the device buffers reads `nodes` first, so no update is lost."""
 from __future__ import annotations
