@@ -2,11 +2,12 @@
 queries and file format; build() runs geometry -> builder -> finalize on a device."""
 from __future__ import annotations
 
+import errno
 import json
 import os
 import pathlib
+import secrets
 import stat
-import tempfile
 import time
 import warnings
 
@@ -79,11 +80,14 @@ class BVH(DeviceSyncedNodes):
     def _root_tri_scale(root):
         return root_tri_scale(root)
 
-    def _release_device_buffers(self):
+    def _release_device_buffers(self, keep_nodes: bool = True):
         """Drops the tree's device copies (nodes, triangles, prim_ids; they return to the
         device's buffer pool, bvhcl.pool). The host arrays stay: the next query uploads
-        them again."""
-        self.nodes                   # a refit's boxes back to the host first (synced.py)
+        them again. keep_nodes=False: for a tree about to be discarded, whose nodes on the
+        device (a build's or a refit's, synced.py) need not be read back first; it must
+        not be used again."""
+        if keep_nodes:
+            self.nodes               # the device's boxes back to the host first (synced.py)
         self._buffers = None
         st = getattr(self, "_refit_state", None)
         if st is not None:
@@ -178,20 +182,19 @@ class BVH(DeviceSyncedNodes):
                  vertices=self.mesh.vertices, faces=self.mesh.faces)
 
 
-_UMASK = os.umask(0)      # read once: os.umask can only be read by setting it
-os.umask(_UMASK)
-
-
 def save_npz(path, meta: dict, **arrays):
     """meta (as JSON) and arrays into the .npz `path`, all or nothing where it can be: to
-    a unique temporary file beside the file (the target of a symlink) and renamed over
-    it, so a failure (metadata that is not JSON, a full disk) leaves an existing file as
-    it was. In a directory that takes no new files, straight into the file."""
+    a new temporary file beside the file (the target of a symlink) and renamed over it,
+    so a failure (metadata that is not JSON, a full disk) leaves an existing file as it
+    was. Only a directory that refuses new files (permissions, read-only) gets the file
+    written in place."""
     text = json.dumps(meta)                       # fails before any file is touched
     target = pathlib.Path(os.path.realpath(path))
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    except OSError:
+        fd, tmp = _new_file_beside(target)
+    except OSError as e:
+        if e.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
+            raise OSError(e.errno, f"{path}: cannot write ({e.strerror})") from None
         fd = None
     if fd is None:
         try:
@@ -203,15 +206,26 @@ def save_npz(path, meta: dict, **arrays):
     try:
         with os.fdopen(fd, "wb") as f:
             np.savez(f, meta=np.array(text), **arrays)
-        # mkstemp's file is private (0600): give it the file's mode, or the usual one
-        os.chmod(tmp, stat.S_IMODE(target.stat().st_mode) if target.exists() else 0o666 & ~_UMASK)
+        if target.exists():                       # an existing file keeps its mode
+            os.chmod(tmp, stat.S_IMODE(target.stat().st_mode))
         os.replace(tmp, target)
     except OSError as e:
-        pathlib.Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise OSError(e.errno, f"{path}: cannot write ({e.strerror}, writing {tmp})") from None
     except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
+
+
+def _new_file_beside(target: pathlib.Path):
+    """(fd, path) of a new file in target's directory under a random name, created with
+    mode 0666 so the process's umask applies as to any new file."""
+    while True:
+        tmp = target.with_name(f".{target.name}.{secrets.token_hex(6)}.tmp")
+        try:
+            return os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666), tmp
+        except FileExistsError:
+            continue
 
 
 def load(path, device=None):

@@ -141,7 +141,7 @@ class DynamicBVH:
         self._excess = 0.0
         self._since_build = 0
         if rival_sah is not None and self._sah0 >= (1.0 - KEEP_MARGIN) * rival_sah:
-            new._release_device_buffers()
+            new._release_device_buffers(keep_nodes=False)    # never handed out: discarded
             return False
         if old is not None and rival_sah is not None:
             old._release_device_buffers()

@@ -116,25 +116,27 @@ def tri_blocks(tris: np.ndarray, scale: float = 1.0) -> np.ndarray:
 
 
 TRI_SAFE = 40   # tri_scale leaves scenes whose coordinates are within 2^+-40 unscaled
-TRI_TOP = 20    # ... and puts a larger scene's largest coordinate near 2^20
+TRI_TOP = 20    # ... and puts a larger scene's largest coordinate at most near 2^20
 
 
 def tri_scale(lo, hi) -> float:
     """The power of two s the device triangles are stored in (s times mesh units; the
     rays are scaled alike in kernels/ray.h, exactly, so hits do not change): 1 for a
-    scene whose largest coordinate magnitude M (of its root box lo, hi) is within
-    2^+-TRI_SAFE. Unscaled, the watertight test's products of coordinates (U ~ r^2,
-    T ~ r^2 t) overflow beyond ~1e19 units and vanish below ~1e-19, and every ray
-    missed (with unit directions, t ~ r, from ~1e13). A larger scene gets s M in
-    [2^19, 2^20): products stay finite for t up to ~2^88 and detail down to ~2^-83 M
-    (s M ~ 1 lost a unit sphere beside a triangle 1e19 away); a smaller one s M in
-    [0.5, 1) (its t are small too). A function of the root box alone, so a saved tree,
-    and a refitted one (BVH.tri_scale follows refits), get their scale back from it."""
+    scene whose largest coordinate magnitude M = f 2^e (of its root box lo, hi) is within
+    2^+-TRI_SAFE. Unscaled, the watertight test's products (U ~ (s r)^2, T ~ (s r)^2 t,
+    t in units of |direction|) overflow beyond ~1e19 units and vanish below ~1e-19, and
+    every ray missed (with unit directions, t ~ r, from ~1e13). A larger scene gets s M
+    near 2^top, top = min(TRI_TOP, (128 - e) // 2 - 4): as high as leaves T finite for
+    unit directions (t ~ M: (s M)^2 M < 2^120), for the most headroom below it for small
+    detail (s M ~ 1 lost a unit sphere beside a triangle 1e19 away; top 20 everywhere
+    lost unit-direction rays beyond ~1e27). A smaller scene gets s M in [0.5, 1). A
+    function of the root box alone, so a saved tree, and a refitted one (BVH.tri_scale
+    follows refits), get their scale back from it."""
     big = max(float(np.max(np.abs(lo))), float(np.max(np.abs(hi))))
     if not (math.isfinite(big) and big > 0.0) or 2.0 ** -TRI_SAFE <= big <= 2.0 ** TRI_SAFE:
         return 1.0
     _, e = math.frexp(big)                    # big = f * 2^e, f in [0.5, 1)
-    top = TRI_TOP if big > 1.0 else 0
+    top = max(0, min(TRI_TOP, (128 - e) // 2 - 4)) if big > 1.0 else 0
     return math.ldexp(1.0, max(-126, min(126, top - e)))
 
 

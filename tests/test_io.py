@@ -118,3 +118,27 @@ def test_save_through_a_symlink_and_from_threads(tmp_path):
         t.join()
     assert errors == [] and bvhcl.load(tmp_path / "same.npz").mesh.n_faces == mesh.n_faces
     assert sorted(p.name for p in tmp_path.iterdir()) == ["link.npz", "real.npz", "same.npz"]
+
+
+def test_save_modes_and_no_fallback_on_a_full_disk(tmp_path, monkeypatch):
+    import errno
+    import os
+    import stat
+    from bvhcl import bvh as bvh_module
+    tree = bvhcl.build(scenes.icosphere(2))
+    old = os.umask(0o077)
+    try:
+        tree.save(tmp_path / "private.npz")          # a new file honours the umask
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "private.npz").stat().st_mode) == 0o600
+    path = tmp_path / "t.npz"
+    tree.save(path)
+    before = path.read_bytes()
+
+    def full(target):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(bvh_module, "_new_file_beside", full)
+    with pytest.raises(OSError, match="t.npz: cannot write .No space left"):
+        tree.save(path)                              # no write-in-place fallback here
+    assert path.read_bytes() == before

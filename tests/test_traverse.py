@@ -196,7 +196,8 @@ def test_subnormal_direction_misses_in_every_layout():
 
 
 @pytest.mark.parametrize("scale, unit_dirs", [(1e25, False), (1e-25, False), (1e37, False),
-                                              (1e15, True), (1e-30, True)])
+                                              (1e15, True), (1e30, True), (1e36, True),
+                                              (1e-30, True)])
 def test_extreme_scene_scales_trace_like_float64(scale, unit_dirs, tmp_path):
     """Scenes far beyond 1e19 or below 1e-19 units (and, with unit directions, beyond
     1e13): the triangle test's products overflowed or vanished in mesh units and every
@@ -296,13 +297,32 @@ def test_triangle_units_follow_refits(start, end, tmp_path):
     d = (end * (rng.uniform(-0.5, 0.5, (500, 3)) - 3 * u)).astype(np.float32)
     want = brute_force(bvhcl.Mesh(moved, base.faces), o, d)
     assert (want.prim >= 0).sum() > 300
-    trees = [bvhcl.build(mesh), bvhcl.build(mesh).collapse(8), bvhcl.build(mesh)]
-    trees[0].refit(moved)
-    trees[1].refit(moved)
-    trees[2].refit(moved, changed=np.arange(base.n_faces)[::2])
-    trees[2].refit(moved)                            # then the rest
+    trees = [bvhcl.build(mesh), bvhcl.build(mesh).collapse(8)]
+    for tree in trees:
+        tree.refit(moved)
     for tree in trees:
         got = tree.intersect(o, d)
         assert compare_hits(got, want)["mismatches"] == 0, type(tree).__name__
         tree.save(tmp_path / "t.npz")
         assert compare_hits(bvhcl.load(tmp_path / "t.npz").intersect(o, d), want)["mismatches"] == 0
+
+
+@pytest.mark.parametrize("wide", [False, True])
+def test_partial_refit_across_units(wide):
+    # two unit spheres; a partial refit moves the second 1e15 out (only its faces
+    # listed): the root box crosses 2^40 and the next query rebuilds the units
+    a, b = scenes.icosphere(2), scenes.icosphere(2)
+    V = np.vstack([a.vertices, b.vertices + np.float32(4)]).astype(np.float64)
+    F = np.vstack([a.faces, b.faces + len(a.vertices)])
+    mesh = bvhcl.Mesh(V, F)
+    tree = bvhcl.build(mesh)
+    tree = tree.collapse(8) if wide else tree
+    assert tree.tri_scale == 1.0
+    moved = V.copy()
+    moved[len(a.vertices):] = b.vertices.astype(np.float64) * 1e15
+    moved = moved.astype(np.float32)
+    tree.refit(moved, changed=np.arange(a.n_faces, 2 * a.n_faces))
+    o, d = rays.random_rays(a, 2000, seed=9)        # at the sphere that stayed
+    want = brute_force(bvhcl.Mesh(moved, F), o, d)
+    assert compare_hits(tree.intersect(o, d), want)["mismatches"] == 0
+    assert tree.tri_scale < 1.0
