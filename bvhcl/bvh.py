@@ -41,8 +41,9 @@ class BVH(DeviceSyncedNodes):
                  device=None, buffers=None, tri_scale=None):
         self.mesh = mesh
         self.nodes = nodes
-        # the device triangles' units (geometry.tri_scale; `buffers` made in them): fixed
-        # for the tree's life, as refits rewrite the triangles in the same units
+        # the device triangles' units (geometry.tri_scale; `buffers` made in them); a
+        # refit writes in these, and the next query moves them to what the new root box
+        # asks for (synced.py _follow_tri_scale)
         self.tri_scale = root_tri_scale(nodes) if tri_scale is None else tri_scale
         self.prim_ids = prim_ids
         self.depth = int(depth)

@@ -6,7 +6,8 @@ both only mark the host array stale, and the first read of `tree.nodes` copies t
 buffer back into it (icosphere(8): 28 MB, 4-7 ms that a build-and-trace, or an animation
 loop which only traces, never pays). An array taken from `nodes` before a refit
 is brought up to date by that read, not by the refit. Everything that drops or replaces
-the device buffers reads `nodes` first, so no update is lost."""
+the device buffers reads `nodes` first, so no update is lost (but for a tree about to be
+discarded: BVH._release_device_buffers(keep_nodes=False))."""
 from __future__ import annotations
 
 import numpy as np
