@@ -19,7 +19,7 @@ from .builders.auto import candidates as auto_candidates
 from .cost import CostModel, sah_cost
 from .device import Timer, get_device
 from .finalize import NODE_DTYPE, finalize
-from .geometry import tri8_bytes, tri_blocks, tri_scale, upload
+from .geometry import tri8_bytes, tri_scale, upload
 from .mesh import Mesh, as_mesh
 from .synced import DeviceSyncedNodes
 
@@ -62,21 +62,6 @@ class BVH(DeviceSyncedNodes):
                 f"depth {self.depth}>")
 
     # --- device buffers ------------------------------------------------------------
-    def _device_buffers(self, device=None):
-        dev = get_device(device) if device is not None else (self._device or get_device())
-        if self._buffers is None or dev is not self._device:
-            self._buffers = (dev.to_device(self.nodes),
-                             dev.to_device(tri_blocks(self._leaf_triangles(), self.tri_scale)),
-                             dev.to_device(self.prim_ids))
-            self._device = dev
-        self._follow_tri_scale(dev)
-        return dev, self._buffers
-
-    def _leaf_triangles(self):
-        if len(self.prim_ids) == 0:
-            return np.zeros((0, 3, 3), np.float32)
-        return self.mesh.vertices[self.mesh.faces[self.prim_ids]]
-
     @staticmethod
     def _root_tri_scale(root):
         return root_tri_scale(root)

@@ -255,9 +255,9 @@ def refit(bvh, vertices, changed=None):
     changed: None (refit everything), or the faces whose vertices moved (indices or a
     bool mask over faces): only the leaves holding them and their ancestors are
     recomputed; faces not listed must keep their positions. An empty `changed` returns
-    at once and leaves the BVH as it is (vertices' shape checked, its values not read); so does a frame whose vertices equal the current
-    ones (one comparison pass, no kernels). Bad input raises ValueError before anything is
-    touched. Returns the BVH; per-stage device seconds of the last refit are in
+    at once and leaves the BVH as it is (vertices' shape checked, its values not read);
+    so does a frame whose vertices equal the current ones (one comparison pass, no
+    kernels). Bad input raises ValueError before anything is touched. Returns the BVH; per-stage device seconds of the last refit are in
     ``bvh._refit_state.last_seconds``."""
     mesh = bvh.mesh
     F = mesh.n_faces

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
+from .device import get_device
 from .geometry import tri_blocks
 
 
@@ -45,6 +46,26 @@ class DeviceSyncedNodes:
         root = np.empty(1, self._nodes.dtype)
         cl.enqueue_copy(self._device.queue, root, self._buffers[0])
         return root
+
+    def _device_buffers(self, device=None):
+        """(device, (nodes, triangle blocks, prim_ids) buffers) on `device` (default: the
+        tree's, else bvhcl's default), uploaded from the host arrays where missing or on
+        another device, in the tree's triangle units."""
+        dev = get_device(device) if device is not None else (self._device or get_device())
+        if self._buffers is None or dev is not self._device:
+            self._buffers = (dev.to_device(self.nodes),
+                             dev.to_device(tri_blocks(self._leaf_triangles(), self.tri_scale)),
+                             dev.to_device(self.prim_ids))
+            self._device = dev
+        self._follow_tri_scale(dev)
+        return dev, self._buffers
+
+    def _leaf_triangles(self) -> np.ndarray:
+        """The mesh's triangles in leaf order, (n, 3, 3) float32: what the device's
+        triangle blocks hold (geometry.tri_blocks)."""
+        if len(self.prim_ids) == 0:
+            return np.zeros((0, 3, 3), np.float32)
+        return self.mesh.vertices[self.mesh.faces[self.prim_ids]]
 
     def _nodes_updated_on_device(self):
         """The device node buffer now holds newer boxes than the host array (and maybe a

@@ -20,7 +20,7 @@ import numpy as np
 from .builders import LeafPolicy
 from .cost import CostModel, box_areas
 from .device import Timer, get_device
-from .geometry import tri8_bytes, tri_blocks, tri_scale
+from .geometry import tri8_bytes, tri_scale
 from .mesh import Mesh
 from .synced import DeviceSyncedNodes
 from .prims import exclusive_scan
@@ -151,24 +151,9 @@ class WideBVH(DeviceSyncedNodes):
         return (f"<bvhcl.WideBVH{self.width} {self.method} from {self.source_method}: "
                 f"{len(self.prim_ids)} prims, {self.n_nodes} nodes, depth {self.depth}>")
 
-    def _device_buffers(self, device=None):
-        dev = get_device(device) if device is not None else (self._device or get_device())
-        if self._buffers is None or dev is not self._device:
-            self._buffers = (dev.to_device(self.nodes),
-                             dev.to_device(tri_blocks(self._leaf_triangles(), self.tri_scale)),
-                             dev.to_device(self.prim_ids))
-            self._device = dev
-        self._follow_tri_scale(dev)
-        return dev, self._buffers
-
     @staticmethod
     def _root_tri_scale(root):
         return wide_tri_scale(root)
-
-    def _leaf_triangles(self):
-        if len(self.prim_ids) == 0:
-            return np.zeros((0, 3, 3), np.float32)
-        return self.mesh.vertices[self.mesh.faces[self.prim_ids]].astype(np.float32)
 
     # --- queries -------------------------------------------------------------------
     def intersect(self, origins, directions, tmin=0.0, tmax=np.inf, *, uv=True,

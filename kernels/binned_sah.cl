@@ -83,7 +83,8 @@ inline int better(float cost, uint imbalance, float best, uint best_imbalance)
 
 /* ---------------------------------------------------------------- large-node phase */
 
-kernel void bin_tasks(global const uint *n_tasks, global const uint *t_node, global const uint *t_begin,
+kernel void bin_tasks(global const uint *n_tasks, global const uint *t_node,
+                      global const uint *t_begin,
                       global const uint *t_end, global const Box *f_cb,
                       global const Box *boxes, global Box *part_bins, global uint *part_cnt)
 {
@@ -193,7 +194,8 @@ kernel void split_large(global const uint *n_level, global const uint *f_node,
     ch_node[2 * i + 1] = c + 1; ch_begin[2 * i + 1] = b + n_left; ch_end[2 * i + 1] = e;
 }
 
-kernel void partition_tasks(global const uint *n_tasks, global const uint *t_node, global const uint *t_begin,
+kernel void partition_tasks(global const uint *n_tasks, global const uint *t_node,
+                            global const uint *t_begin,
                             global const uint *t_end, global const Box *f_cb,
                             global const uint *s_axis, global const uint *s_bin,
                             global const uint *t_loff, global const uint *t_roff,

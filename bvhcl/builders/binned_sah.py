@@ -142,10 +142,10 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
         fn, fb, fe, ff = f[0]
         dev.run(ks["bin_tasks"], task_launch, n_tasks, tasks[0], tasks[1], tasks[2], f_cb[0],
                 rec[par], part_bins, part_cnt, local=1, timer=timer, stage="bin")
-        dev.run(ks["split_large"], node_launch, n_level, fn, fb, fe, f_cb[0], ff, tasks[2], part_bins,
-                part_cnt, ct, ci, depth >= DEPTH_GUARD, next_node, raw, s_axis, s_bin, tasks[3],
-                tasks[4], ch[0], ch[1], ch[2], float(geom.area_scale), local=1, timer=timer,
-                stage="bin")
+        dev.run(ks["split_large"], node_launch, n_level, fn, fb, fe, f_cb[0], ff, tasks[2],
+                part_bins, part_cnt, ct, ci, depth >= DEPTH_GUARD, next_node, raw, s_axis,
+                s_bin, tasks[3], tasks[4], ch[0], ch[1], ch[2], float(geom.area_scale),
+                local=1, timer=timer, stage="bin")
         dev.run(ks["partition_tasks"], task_launch, n_tasks, tasks[0], tasks[1], tasks[2], f_cb[0],
                 s_axis, s_bin, tasks[3], tasks[4], rec[par], rec[1 - par], t_cb,
                 local=1, timer=timer, stage="partition")
