@@ -5,7 +5,8 @@
    with its bounds and SAH collapse, finalize = layout + reorder), for morton_bits 30
    and 63.
 2. For every mesh in ../shared/meshes (or BVHCL_MESHES): SAH of LBVH and PLOC relative
-   to the best SAH builder registered (sweep_sah, else binned_sah, else midpoint), build
+   to the best SAH builder registered (sweep_sah, else binned_sah, else midpoint), PLOC's
+   also without its sweep SAH top (merges only, builders/ploc.py SAH_TOP), build
    times as ratios to Embree's build, and camera-ray Mrays/s of PLOC's tree against
    binned SAH's.
 3. SAH with morton_bits 30 against 63 on the largest meshes.
@@ -27,6 +28,7 @@ import numpy as np
 
 import bvhcl
 from bvhcl import rays, scenes
+from bvhcl.builders import ploc
 from bvhcl.reference import EmbreeReference
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -109,17 +111,28 @@ def section_lbvh(runs, emb_runs, lines):
               "reorder.", ""]
 
 
+def ploc_merges_only_sah(mesh) -> float:
+    """PLOC's SAH without its sweep SAH top (builders/ploc.py SAH_TOP): merges only."""
+    saved = ploc.SAH_TOP
+    ploc.SAH_TOP = False
+    try:
+        return bvhcl.build(mesh, method="ploc").stats()["sah"]
+    finally:
+        ploc.SAH_TOP = saved
+
+
 def section_meshes(mesh_list, runs, emb_runs, lines):
     ref = ref_method()
     have_binned = "binned_sah" in bvhcl.methods()
     lines += [f"## Quality and build time per mesh (SAH relative to `{ref}`)", "",
               f"| mesh | triangles | SAH {ref} | LBVH SAH ratio | PLOC SAH ratio | "
+              "PLOC, merges only | "
               + ("binned SAH ratio | " if have_binned else "") +
               "Embree build ms | LBVH ms (/Embree) | PLOC ms (/Embree) | "
               "PLOC Mrays/s (nodes/ray) | " + ("binned Mrays/s (nodes/ray) |" if have_binned else ""),
-              "|---|---:|---:|---:|---:|" + ("---:|" if have_binned else "") + "---:|---:|---:|---:|"
+              "|---|---:|---:|---:|---:|---:|" + ("---:|" if have_binned else "") + "---:|---:|---:|---:|"
               + ("---:|" if have_binned else "")]
-    ratios = {"lbvh": [], "ploc": [], "binned": [], "lbvh_t": [], "ploc_t": []}
+    ratios = {"lbvh": [], "ploc": [], "ploc_merges": [], "binned": [], "lbvh_t": [], "ploc_t": []}
     for name, mesh in mesh_list:
         emb = embree_build(mesh, emb_runs)
         ref_sah = bvhcl.build(mesh, method=ref).stats()["sah"]
@@ -130,7 +143,9 @@ def section_meshes(mesh_list, runs, emb_runs, lines):
         ratios["ploc"].append(pr)
         ratios["lbvh_t"].append(lw / emb)
         ratios["ploc_t"].append(pw / emb)
-        cells = [name, f"{mesh.n_faces:,}", f"{ref_sah:.2f}", f"{lr:.3f}", f"{pr:.3f}"]
+        ratios["ploc_merges"].append(ploc_merges_only_sah(mesh) / ref_sah)
+        cells = [name, f"{mesh.n_faces:,}", f"{ref_sah:.2f}", f"{lr:.3f}", f"{pr:.3f}",
+                 f"{ratios['ploc_merges'][-1]:.3f}"]
         if have_binned:
             bb = bvhcl.build(mesh, method="binned_sah")
             ratios["binned"].append(bb.stats()["sah"] / ref_sah)

@@ -240,10 +240,119 @@ inline ulong ploc_pair_key(global const Box *cl_box, int a, int j, float s)   /*
     return ((ulong)as_uint(d) << 32) | (ulong)((j - a) << 2) | ((ulong)(a & 1) << 1);
 }
 
+/* The top of the tree the other way: a top-down sweep SAH over the m clusters left
+ * (each one a primitive with its box and triangle count), into td_raw / td_box /
+ * td_meta at the same raw slots 0 .. m - 2 the PLOC tail would use (root 0, the others
+ * in creation order, so children after parents). PLOC's bottom-up merges place the
+ * top badly on closed scanned surfaces (the tree 6-11% above sweep SAH, most of it in
+ * the top ~11 levels: bench/bench_lbvh_ploc.py) and well on architectural scenes
+ * (below sweep SAH); ploc_finish builds both and keeps the cheaper.
+ * Scratch (m entries each unless said): keys and ktmp (ulong), idx (3m: the clusters
+ * sorted by centroid per axis, each node a range of all three), side, rcost (float),
+ * stack (3m). Ties as everywhere: equal cost, the more balanced split. */
+inline global ulong *sort_keys_global(global ulong *a, global ulong *b, uint m)
+{
+    for (uint w = 1; w < m; w *= 2) {          /* bottom-up merge sort, a -> b, swap */
+        for (uint lo = 0; lo < m; lo += 2 * w) {
+            uint mid = OP_MIN(lo + w, m), hi = OP_MIN(lo + 2 * w, m);
+            uint i = lo, j = mid, k = lo;
+            while (i < mid && j < hi) b[k++] = a[i] <= a[j] ? a[i++] : a[j++];
+            while (i < mid) b[k++] = a[i++];
+            while (j < hi) b[k++] = a[j++];
+        }
+        global ulong *t = a; a = b; b = t;
+    }
+    return a;
+}
+
+inline void sah_top(uint m, global const uint *cl_node, global const Box *cl_box,
+                    global const Box *node_box, global const uint2 *meta,
+                    global ulong *keys, global ulong *ktmp, global uint *idx, global uint *side,
+                    global float *rcost, global uint *stack, global uint2 *td_raw,
+                    global Box *td_box, global uint2 *td_meta, CollapseRule cm)
+{
+    for (uint a = 0; a < 3; ++a) {
+        for (uint c = 0; c < m; ++c)
+            keys[c] = ((ulong)float_to_ordered(axis_of(cl_box[c].lo + cl_box[c].hi, a)) << 32) | c;
+        global const ulong *sorted = sort_keys_global(keys, ktmp, m);
+        for (uint k = 0; k < m; ++k) idx[a * m + k] = (uint)sorted[k];
+    }
+    uint sp = 0, next_slot = 1;
+    stack[0] = 0; stack[1] = m; stack[2] = 0; sp = 1;
+    while (sp) {
+        --sp;
+        uint b = stack[3 * sp], e = stack[3 * sp + 1], slot = stack[3 * sp + 2];
+        uint cnt = e - b;
+        float best = INFINITY;
+        uint best_imb = 0xFFFFFFFFu, best_axis = 0, best_k = b + cnt / 2;  /* NaN: median */
+        for (uint a = 0; a < 3; ++a) {
+            global const uint *ix = idx + a * m;
+            Box acc = box_empty();
+            uint n_acc = 0;
+            for (uint k = e - 1; k > b; --k) {
+                Box x = cl_box[ix[k]];
+                acc = box_union(acc, x);
+                n_acc += unpack_count(x.hi.w);
+                rcost[k] = scaled_area(acc.lo, acc.hi, cm.area_scale) * (float)n_acc;
+            }
+            acc = box_empty();
+            n_acc = 0;
+            for (uint k = b + 1; k < e; ++k) {
+                Box x = cl_box[ix[k - 1]];
+                acc = box_union(acc, x);
+                n_acc += unpack_count(x.hi.w);
+                float c = scaled_area(acc.lo, acc.hi, cm.area_scale) * (float)n_acc + rcost[k];
+                uint imb = 2 * (k - b) > cnt ? 2 * (k - b) - cnt : cnt - 2 * (k - b);
+                if (c < best || (c == best && imb < best_imb)) {
+                    best = c; best_imb = imb; best_axis = a; best_k = k;
+                }
+            }
+        }
+        global const uint *bx = idx + best_axis * m;
+        for (uint k = b; k < e; ++k) side[bx[k]] = k < best_k;
+        for (uint a = 0; a < 3; ++a) {               /* stable partition of the others */
+            if (a == best_axis) continue;
+            global uint *ix = idx + a * m;
+            uint l = b, r = 0;
+            for (uint k = b; k < e; ++k) {
+                uint c = ix[k];
+                if (side[c]) ix[l++] = c; else keys[r++] = c;   /* keys: free scratch now */
+            }
+            for (uint k = 0; k < r; ++k) ix[l + k] = (uint)keys[k];
+        }
+        uint child[2];
+        uint range[3] = {b, best_k, e};
+        for (uint h = 0; h < 2; ++h) {
+            if (range[h + 1] - range[h] == 1) { child[h] = cl_node[bx[range[h]]]; continue; }
+            child[h] = next_slot++;
+            stack[3 * sp] = range[h]; stack[3 * sp + 1] = range[h + 1];
+            stack[3 * sp + 2] = child[h]; ++sp;
+        }
+        td_raw[slot] = (uint2)(child[0], child[1]);
+    }
+    /* children after parents: one backward pass makes every node's bottom-up results */
+    for (uint s = m - 1; s-- > 0;) {
+        uint2 r = td_raw[s];
+        Box bl = r.x < m - 1 ? td_box[r.x] : node_box[r.x];
+        uint2 ml = r.x < m - 1 ? td_meta[r.x] : meta[r.x];
+        Box br = r.y < m - 1 ? td_box[r.y] : node_box[r.y];
+        uint2 mr = r.y < m - 1 ? td_meta[r.y] : meta[r.y];
+        Box pb;
+        uint2 pm;
+        combine(bl, ml, br, mr, cm, &pb, &pm);
+        td_box[s] = pb;
+        td_meta[s] = pm;
+    }
+}
+
 kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint2 *cl_meta,
                         global uint *state, global uint *nn, global uint2 *raw,
                         global Box *node_box,
-                        global uint2 *meta, float trav_cost, float isect_cost,
+                        global uint2 *meta, uint with_sah_top, global ulong *keys,
+                        global ulong *ktmp, global uint *idx, global uint *side,
+                        global float *rcost, global uint *stack, global uint2 *td_raw,
+                        global Box *td_box, global uint2 *td_meta,
+                        float trav_cost, float isect_cost,
                         uint leaf_size, uint max_leaf_size, uint do_collapse,
                         float area_scale)
 {
@@ -252,6 +361,10 @@ kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint2 *
     if (get_global_id(0) != 0) return;
     int m = (int)state[0];
     uint next = state[1];
+    uint m_top = (uint)m;      /* both tops fill raw slots 0 .. m_top - 2 (next == m_top - 1) */
+    if (with_sah_top)
+        sah_top(m_top, cl_node, cl_box, node_box, meta, keys, ktmp, idx, side, rcost, stack,
+                td_raw, td_box, td_meta, cm);
     while (m > 1) {
         for (int i = 0; i < m; ++i) {
             ulong best = ~0ul;
@@ -282,6 +395,13 @@ kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint2 *
         next -= rank;
         m = w;
     }
+    /* the sweep's top only where strictly cheaper: ties keep PLOC's */
+    if (with_sah_top && td_box[0].lo.w < node_box[0].lo.w)
+        for (uint k = 0; k + 1 < m_top; ++k) {
+            raw[k] = td_raw[k];
+            node_box[k] = td_box[k];
+            meta[k] = td_meta[k];
+        }
     state[0] = (uint)m;
     state[1] = next;
 }

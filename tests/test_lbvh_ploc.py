@@ -2,6 +2,8 @@
 builders (identical, flat, far offset, one and two triangles), both Morton widths,
 PLOC determinism and option errors. The shared matrix in test_builders.py covers the
 rest (real meshes, leaf sizes, degenerate faces)."""
+import itertools
+
 import numpy as np
 import pytest
 
@@ -156,6 +158,7 @@ def test_ploc_tree_does_not_depend_on_batching(monkeypatch):
     parallel rule exactly and chunk boundaries (pairs split across them, chunks past the
     live count) must not matter, so every setting gives the same tree."""
     from bvhcl.builders import ploc
+    monkeypatch.setattr(ploc, "SAH_TOP", False)    # its top depends on TAIL by design
     mesh = scenes.random_soup(20_000, seed=8)
     want = bvhcl.build(mesh, method="ploc")
     check_build(want, mesh, n_random=1000, camera=16)
@@ -185,17 +188,23 @@ def test_breadth_first_emit_does_not_depend_on_run_size(monkeypatch):
         assert got.prim_ids.tobytes() == want.prim_ids.tobytes(), run_max
         assert got.depth == want.depth
 
-def _reference_ploc_sah(lo, hi, radius):
-    """numpy PLOC over clusters in the given order (leaf cost 1, one triangle a leaf):
-    nearest neighbour by merged area within radius, mutual pairs merge, in-order
-    compaction. Returns the normalised SAH."""
-    def area(l, h):
-        d = h - l
-        return 2 * (d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0])
-    total = area(lo, hi).sum()
-    L, H = lo.copy(), hi.copy()
-    while len(L) > 1:
+def _area(l, h):
+    d = h - l
+    return 2 * (d[..., 0] * d[..., 1] + d[..., 1] * d[..., 2] + d[..., 2] * d[..., 0])
+
+
+def _reference_ploc(lo, hi, radius, stop=1, batch=1):
+    """numpy PLOC over clusters in the given order (one triangle a leaf): nearest
+    neighbour by merged area within radius, mutual pairs merge, in-order compaction,
+    in batches of `batch` iterations until at most `stop` clusters are left (as the
+    host checks). Returns (summed area of every node made, the clusters' lo, hi and
+    triangle counts)."""
+    total = _area(lo, hi).sum()
+    L, H, C = lo.copy(), hi.copy(), np.ones(len(lo))
+    for it in itertools.count():
         n = len(L)
+        if n == 1 or (it % batch == 0 and n <= stop):
+            break
         idx = np.arange(n)
         best, bj = np.full(n, np.inf), np.full(n, -1)
         for t in range(1, radius + 1):
@@ -203,23 +212,58 @@ def _reference_ploc_sah(lo, hi, radius):
                 j = idx + s * t
                 ok = (j >= 0) & (j < n)
                 jj = np.clip(j, 0, n - 1)
-                d = np.where(ok, area(np.minimum(L, L[jj]), np.maximum(H, H[jj])), np.inf)
+                d = np.where(ok, _area(np.minimum(L, L[jj]), np.maximum(H, H[jj])), np.inf)
                 better = d < best
                 best[better], bj[better] = d[better], jj[better]
         mutual = bj[bj] == idx
         merge, absorbed = mutual & (idx < bj), mutual & (idx > bj)
         L = np.where(merge[:, None], np.minimum(L, L[bj]), L)
         H = np.where(merge[:, None], np.maximum(H, H[bj]), H)
-        total += area(L[merge], H[merge]).sum()
-        L, H = L[~absorbed], H[~absorbed]
-    return total / area(L, H)[0]
+        C = np.where(merge, C + C[bj], C)
+        total += _area(L[merge], H[merge]).sum()
+        L, H, C = L[~absorbed], H[~absorbed], C[~absorbed]
+    return total, L, H, C
+
+
+def _reference_ploc_sah(lo, hi, radius):
+    """The normalised SAH (leaf cost 1) of _reference_ploc's tree."""
+    total, L, H, _ = _reference_ploc(lo, hi, radius)
+    return total / _area(L, H)[0]
+
+
+def _reference_sweep_areas(L, H, C):
+    """Summed area of the inner nodes of a top-down sweep SAH tree over clusters
+    (cost: area times triangles on each side; ties to the more balanced split)."""
+    total, todo = 0.0, [np.arange(len(L))]
+    while todo:
+        ids = todo.pop()
+        if len(ids) == 1:
+            continue
+        total += _area(L[ids].min(0), H[ids].max(0))
+        best = None
+        for axis in range(3):
+            o = ids[np.argsort((L[ids] + H[ids])[:, axis], kind="stable")]
+            pl, ph = np.minimum.accumulate(L[o]), np.maximum.accumulate(H[o])
+            sl = np.minimum.accumulate(L[o][::-1])[::-1]
+            sh = np.maximum.accumulate(H[o][::-1])[::-1]
+            nl = np.cumsum(C[o])
+            cost = _area(pl[:-1], ph[:-1]) * nl[:-1] + _area(sl[1:], sh[1:]) * (nl[-1] - nl[:-1])
+            k = np.arange(1, len(o))
+            key = min(zip(cost, np.abs(2 * k - len(o)), k))
+            if best is None or key[:2] < best[0][:2]:
+                best = (key, o)
+        k, o = best[0][2], best[1]
+        todo += [o[:k], o[k:]]
+    return total
 
 
 @pytest.mark.parametrize("radius", [3, 8, 12])
-def test_ploc_matches_numpy_reference(device, radius):
+def test_ploc_matches_numpy_reference(device, radius, monkeypatch):
     """The device clustering (parallel iterations, then the sequential tail) makes the
     tree a plain numpy PLOC makes from the same Morton order (compared by SAH)."""
+    from bvhcl.builders import ploc
     from bvhcl.builders.lbvh import sorted_morton
+    monkeypatch.setattr(ploc, "SAH_TOP", False)
     mesh = scenes.random_soup(5000, seed=radius)
     geom = geometry.upload(device, mesh, Timer())
     _, order = sorted_morton(geom, 30, Timer())
@@ -229,6 +273,47 @@ def test_ploc_matches_numpy_reference(device, radius):
                                boxes["hi"][order, :3].astype(np.float64), radius)
     got = bvhcl.build(mesh, method="ploc", radius=radius, leaf_size=1, max_leaf_size=1)
     assert got.stats()["sah"] == pytest.approx(want, rel=1e-6)
+
+
+@pytest.mark.parametrize("scene", ["soup", "icosphere"])
+def test_ploc_sah_top_matches_numpy_reference(device, scene, monkeypatch):
+    """Once TAIL clusters are left, the tail builds the top both ways, PLOC's merges and
+    a top-down sweep SAH over the clusters, and keeps the cheaper: the tree's SAH is
+    the lower of the two numpy references' from the same clusters."""
+    from bvhcl.builders import ploc
+    from bvhcl.builders.lbvh import sorted_morton
+    monkeypatch.setattr(ploc, "TAIL", 700)
+    mesh = scenes.random_soup(3000, seed=5) if scene == "soup" else scenes.icosphere(3)
+    geom = geometry.upload(device, mesh, Timer())
+    _, order = sorted_morton(geom, 30, Timer())
+    order = device.read(order, np.uint32, geom.n)
+    boxes = device.read(geom.boxes, geometry.BOX_DTYPE, geom.n)
+    lo = boxes["lo"][order, :3].astype(np.float64)
+    hi = boxes["hi"][order, :3].astype(np.float64)
+    below, L, H, C = _reference_ploc(lo, hi, 8, stop=ploc.TAIL, batch=ploc.SYNC_EVERY)
+    root = _area(lo.min(0), hi.max(0))
+    plain = (below + _reference_ploc(L, H, 8)[0] - _area(L, H).sum()) / root
+    swept = (below + _reference_sweep_areas(L, H, C)) / root
+    got = bvhcl.build(mesh, method="ploc", leaf_size=1, max_leaf_size=1)
+    check_contract(got, mesh)
+    assert got.stats()["sah"] == pytest.approx(min(plain, swept), rel=1e-4)
+    assert swept < plain        # both scenes: the sweep's top is the cheaper one
+    monkeypatch.setattr(ploc, "SAH_TOP", False)
+    assert bvhcl.build(mesh, method="ploc", leaf_size=1,
+                       max_leaf_size=1).stats()["sah"] == pytest.approx(plain, rel=1e-6)
+
+
+def test_ploc_sah_top_never_costs_more(monkeypatch):
+    """With the leaf collapse too (default leaf policy): the kept top is never dearer
+    than PLOC's, and where PLOC's is cheaper (a scene of separate clumps, which merging
+    by area groups well) the tree is PLOC's own."""
+    from bvhcl.builders import ploc
+    for mesh in (scenes.icosphere(4), scenes.random_soup(6000, seed=2), scenes.grid(40, 40)):
+        with_top = bvhcl.build(mesh, method="ploc")
+        monkeypatch.setattr(ploc, "SAH_TOP", False)
+        plain = bvhcl.build(mesh, method="ploc")
+        monkeypatch.setattr(ploc, "SAH_TOP", True)
+        assert with_top.stats()["sah"] <= plain.stats()["sah"]
 
 
 @pytest.mark.parametrize("bits", [30, 63])
@@ -304,17 +389,23 @@ def test_builder_bottom_up_equals_finalize(method, scene, monkeypatch):
             assert (g == w).all(), (std, name, int(np.flatnonzero(g != w)[0]))
 
 
-def test_ploc_too_deep_to_trace_falls_back():
+def test_ploc_too_deep_to_trace_falls_back(monkeypatch):
     # nested triangles sharing a corner: PLOC merges one per level (depth ~590), deeper
-    # than traversal goes; build() warns and builds with binned SAH instead
+    # than traversal goes; build() warns and builds with binned SAH instead. (With its
+    # sweep SAH top, which covers all 600 here, PLOC itself makes a depth-13 tree.)
+    from bvhcl.builders import ploc
     n, r = 600, 1.02
     s = r ** np.arange(n)
     base = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float64)
     tri = base[None] * s[:, None, None] + np.array([0, 0, 1e-3]) * np.arange(n)[:, None, None]
     mesh = bvhcl.Mesh.from_triangles(tri)
+    with_top = bvhcl.build(mesh, method="ploc")
+    monkeypatch.setattr(ploc, "SAH_TOP", False)
     with pytest.warns(RuntimeWarning, match="depth .* exceeds the traversal's limit 255"):
-        bvh = bvhcl.build(mesh, method="ploc")
-    assert bvh.method == "binned_sah" and bvh.depth <= 255
-    bvh.validate()
-    h = bvh.intersect([[0.2, 0.2, 10.0]], [[0, 0, -1.0]])
-    assert h.prim[0] == n - 1 and h.t[0] == pytest.approx(10.0 - 0.599, rel=1e-6)
+        fallback = bvhcl.build(mesh, method="ploc")
+    assert fallback.method == "binned_sah" and fallback.depth <= 255
+    assert with_top.method == "ploc" and with_top.depth <= 20
+    for bvh in (with_top, fallback):
+        bvh.validate()
+        h = bvh.intersect([[0.2, 0.2, 10.0]], [[0, 0, -1.0]])
+        assert h.prim[0] == n - 1 and h.t[0] == pytest.approx(10.0 - 0.599, rel=1e-6)

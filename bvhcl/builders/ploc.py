@@ -16,7 +16,18 @@ iterations and then reads 8 bytes to learn the new count (the launch size of the
 batch) and whether the batch merged anything (if not, the next iteration forces a
 merge, so degenerate inputs always terminate). Once at most `TAIL` clusters are left,
 one single-work-item launch runs the remaining iterations (same rule, same tree): the
-last ~25 iterations would otherwise cost ~5 launches each for little work."""
+last ~25 iterations would otherwise cost ~5 launches each for little work.
+
+The top both ways (SAH_TOP): that launch also builds the top over those clusters by a
+top-down sweep SAH (each cluster a primitive with its box and triangle count) and keeps
+whichever of the two tops costs less (bottom-up SAH with the leaf collapse; ties keep
+PLOC's). Merging by area places the top levels of closed scanned surfaces badly and of
+architectural scenes well: with TAIL = 4096 the SAH against sweep_sah falls from
+1.12 to 1.05 on fandisk, 1.12 to 1.07 on the bunny and lucy, 1.13 to 1.09 on
+turbine_blade, and Sponza, Van Gogh room, Vianney house keep PLOC's (0.886, 0.857,
+0.990); a plain numpy PLOC topped the same way gives the same costs (tests). It costs
+the launch ~1.3 ms on the bunny; TAIL 2048 saves ~0.7 ms for ~1% more SAH there,
+8192 costs ~1.5 ms more for ~1.5% less."""
 from __future__ import annotations
 
 import numpy as np
@@ -26,7 +37,8 @@ from . import BottomUp, RawTree, collapse_rule, register
 from .lbvh import sorted_morton
 
 SYNC_EVERY = 3
-TAIL = 2048         # at most this many clusters left: one sequential launch finishes
+TAIL = 4096         # at most this many clusters left: one sequential launch finishes
+SAH_TOP = True      # ... and builds their top by sweep SAH too, keeping the cheaper
 NN_CHUNK = 64       # kernels/ploc.cl: clusters per work-item of the neighbour search
 # compaction: clusters per work-item at least, and at most SCAN_BLOCK / 2 chunks, so that
 # the scan of their (survivor, merge) counts is one launch
@@ -84,7 +96,11 @@ def build_ploc(geom, policy, cost, timer, radius=8, morton_bits=30):
         force = live == m            # a whole batch without a merge: force one
         m = live
     if m > 1:
+        top = max(2, m) if SAH_TOP else 2
+        scratch = (dev.empty(8 * top), dev.empty(8 * top), dev.empty(12 * top),
+                   dev.empty(4 * top), dev.empty(4 * top), dev.empty(12 * top),
+                   dev.empty(8 * top), dev.empty(32 * top), dev.empty(8 * top))
         dev.run(ks["ploc_finish"], 1, node[0], box[0], meta[0], state[0], nn, raw, bu.box, bu.meta,
-                *rule, local=1, timer=timer, stage="ploc")
+                SAH_TOP, *scratch, *rule, local=1, timer=timer, stage="ploc")
     return RawTree(raw, 2 * n - 1, order, sah_collapse=True, contiguous=False, bottom_up=bu,
                    stages=("bounds", "morton", "sort", "ploc", "finalize"))
