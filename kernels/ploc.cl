@@ -351,7 +351,7 @@ kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint2 *
                         global uint2 *meta, uint with_sah_top, global ulong *keys,
                         global ulong *ktmp, global uint *idx, global uint *side,
                         global float *rcost, global uint *stack, global uint2 *td_raw,
-                        global Box *td_box, global uint2 *td_meta,
+                        global Box *td_box, global uint2 *td_meta, uint max_height,
                         float trav_cost, float isect_cost,
                         uint leaf_size, uint max_leaf_size, uint do_collapse,
                         float area_scale)
@@ -395,8 +395,11 @@ kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint2 *
         next -= rank;
         m = w;
     }
-    /* the sweep's top only where strictly cheaper: ties keep PLOC's */
-    if (with_sah_top && td_box[0].lo.w < node_box[0].lo.w)
+    /* the sweep's top only where strictly cheaper (ties keep PLOC's), and not where it
+     * would make the tree deeper than traversal goes when PLOC's does not */
+    uint td_height = td_meta[0].y & ~IS_LEAF, ploc_height = meta[0].y & ~IS_LEAF;
+    if (with_sah_top && td_box[0].lo.w < node_box[0].lo.w &&
+        (td_height <= max_height || td_height <= ploc_height))
         for (uint k = 0; k + 1 < m_top; ++k) {
             raw[k] = td_raw[k];
             node_box[k] = td_box[k];

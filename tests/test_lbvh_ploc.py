@@ -303,6 +303,25 @@ def test_ploc_sah_top_matches_numpy_reference(device, scene, monkeypatch):
                        max_leaf_size=1).stats()["sah"] == pytest.approx(plain, rel=1e-6)
 
 
+def test_ploc_sah_top_not_kept_where_too_deep(monkeypatch):
+    """A sweep top that makes the tree deeper than traversal goes (here: than a lowered
+    limit) is not kept where PLOC's own is shallower; a deeper one within the limit,
+    or one no deeper than PLOC's, is. This scene's sweep top over 64 clusters is
+    cheaper and one level deeper than PLOC's."""
+    from bvhcl.builders import ploc
+    mesh = scenes.random_soup(1000, seed=1, size=0.01)
+    monkeypatch.setattr(ploc, "TAIL", 64)
+    monkeypatch.setattr(ploc, "SAH_TOP", False)
+    plain = bvhcl.build(mesh, method="ploc")
+    monkeypatch.setattr(ploc, "SAH_TOP", True)
+    topped = bvhcl.build(mesh, method="ploc")
+    assert topped.stats()["sah"] < plain.stats()["sah"] and topped.depth == plain.depth + 1
+    for limit, want in ((topped.depth, topped), (plain.depth, plain), (1, plain)):
+        monkeypatch.setattr(ploc, "MAX_DEPTH", limit)
+        got = bvhcl.build(mesh, method="ploc")
+        assert got.nodes.tobytes() == want.nodes.tobytes(), limit
+
+
 def test_ploc_sah_top_never_costs_more(monkeypatch):
     """With the leaf collapse too (default leaf policy): the kept top is never dearer
     than PLOC's, and where PLOC's is cheaper (a scene of separate clumps, which merging

@@ -21,7 +21,8 @@ last ~25 iterations would otherwise cost ~5 launches each for little work.
 The top both ways (SAH_TOP): that launch also builds the top over those clusters by a
 top-down sweep SAH (each cluster a primitive with its box and triangle count) and keeps
 whichever of the two tops costs less (bottom-up SAH with the leaf collapse; ties keep
-PLOC's). Merging by area places the top levels of closed scanned surfaces badly and of
+PLOC's; a sweep top that would make the tree deeper than traversal goes, MAX_DEPTH, is
+kept only if PLOC's is no shallower). Merging by area places the top levels of closed scanned surfaces badly and of
 architectural scenes well: with TAIL = 4096 the SAH against sweep_sah falls from
 1.12 to 1.05 on fandisk, 1.12 to 1.07 on the bunny and lucy, 1.13 to 1.09 on
 turbine_blade, and Sponza, Van Gogh room, Vianney house keep PLOC's (0.886, 0.857,
@@ -33,6 +34,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..prims import SCAN_BLOCK, exclusive_scan
+from ..traverse import MAX_DEPTH
 from . import BottomUp, RawTree, collapse_rule, register
 from .lbvh import sorted_morton
 
@@ -101,6 +103,6 @@ def build_ploc(geom, policy, cost, timer, radius=8, morton_bits=30):
                    dev.empty(4 * top), dev.empty(4 * top), dev.empty(12 * top),
                    dev.empty(8 * top), dev.empty(32 * top), dev.empty(8 * top))
         dev.run(ks["ploc_finish"], 1, node[0], box[0], meta[0], state[0], nn, raw, bu.box, bu.meta,
-                SAH_TOP, *scratch, *rule, local=1, timer=timer, stage="ploc")
+                SAH_TOP, *scratch, MAX_DEPTH, *rule, local=1, timer=timer, stage="ploc")
     return RawTree(raw, 2 * n - 1, order, sah_collapse=True, contiguous=False, bottom_up=bu,
                    stages=("bounds", "morton", "sort", "ploc", "finalize"))
