@@ -345,6 +345,13 @@ inline void sah_top(uint m, global const uint *cl_node, global const Box *cl_box
     }
 }
 
+inline bool sah_top_wins(float td_cost, uint td_height, float ploc_cost, uint ploc_height,
+                         uint max_height)
+{
+    return (td_cost < ploc_cost || ploc_height > max_height) &&
+           (td_height <= max_height || td_height <= ploc_height);
+}
+
 kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint2 *cl_meta,
                         global uint *state, global uint *nn, global uint2 *raw,
                         global Box *node_box,
@@ -395,11 +402,11 @@ kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint2 *
         next -= rank;
         m = w;
     }
-    /* the sweep's top only where strictly cheaper (ties keep PLOC's), and not where it
-     * would make the tree deeper than traversal goes when PLOC's does not */
-    uint td_height = td_meta[0].y & ~IS_LEAF, ploc_height = meta[0].y & ~IS_LEAF;
-    if (with_sah_top && td_box[0].lo.w < node_box[0].lo.w &&
-        (td_height <= max_height || td_height <= ploc_height))
+    /* The sweep's top where strictly cheaper (ties keep PLOC's) or where PLOC's makes
+     * the tree deeper than traversal goes; never where the sweep's would be too deep
+     * and deeper than PLOC's. */
+    if (with_sah_top && sah_top_wins(td_box[0].lo.w, td_meta[0].y & ~IS_LEAF,
+                                     node_box[0].lo.w, meta[0].y & ~IS_LEAF, max_height))
         for (uint k = 0; k + 1 < m_top; ++k) {
             raw[k] = td_raw[k];
             node_box[k] = td_box[k];

@@ -3,6 +3,7 @@ builders (identical, flat, far offset, one and two triangles), both Morton width
 PLOC determinism and option errors. The shared matrix in test_builders.py covers the
 rest (real meshes, leaf sizes, degenerate faces)."""
 import itertools
+import warnings
 
 import numpy as np
 import pytest
@@ -324,15 +325,35 @@ def test_ploc_sah_top_not_kept_where_too_deep(monkeypatch):
 
 def test_ploc_sah_top_never_costs_more(monkeypatch):
     """With the leaf collapse too (default leaf policy): the kept top is never dearer
-    than PLOC's, and where PLOC's is cheaper (a scene of separate clumps, which merging
-    by area groups well) the tree is PLOC's own."""
+    than PLOC's; where PLOC's is cheaper (the bundled scene's rooms) or as cheap (ties:
+    identical triangles, a flat grid, where the two tops differ) the tree is PLOC's
+    own, bit for bit."""
     from bvhcl.builders import ploc
-    for mesh in (scenes.icosphere(4), scenes.random_soup(6000, seed=2), scenes.grid(40, 40)):
+    for mesh, keeps_ploc in ((scenes.icosphere(4), False), (scenes.random_soup(6000, seed=2), False),
+                             (scenes.default_scene(), True), (scenes.identical(5000), True),
+                             (scenes.grid(8, 8), True)):
         with_top = bvhcl.build(mesh, method="ploc")
         monkeypatch.setattr(ploc, "SAH_TOP", False)
         plain = bvhcl.build(mesh, method="ploc")
         monkeypatch.setattr(ploc, "SAH_TOP", True)
         assert with_top.stats()["sah"] <= plain.stats()["sah"]
+        assert (with_top.nodes.tobytes() == plain.nodes.tobytes()) == keeps_ploc, mesh.n_faces
+
+
+def test_ploc_sah_top_replaces_a_top_too_deep_to_trace():
+    """PLOC's own top over 300 nested triangles is cheaper but 299 levels deep, beyond
+    traversal's 255; the sweep's (17 levels) is kept instead, so the build needs no
+    fallback to binned SAH."""
+    n, r = 300, 1.05
+    s = r ** np.arange(n)
+    base = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float64)
+    tri = base[None] * s[:, None, None] + np.array([0, 0, 1e-3]) * np.arange(n)[:, None, None]
+    mesh = bvhcl.Mesh.from_triangles(tri)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")            # no depth fallback warning
+        bvh = bvhcl.build(mesh, method="ploc", leaf_size=1, max_leaf_size=1)
+    assert bvh.method == "ploc" and bvh.depth <= 255
+    check_build(bvh, mesh, n_random=500, camera=8)
 
 
 @pytest.mark.parametrize("bits", [30, 63])

@@ -10,7 +10,9 @@ acceptable up to ~300k triangles.
 "high" builds two trees and keeps the one of lower SAH: PLOC builds faster than sweep SAH
 and beats its SAH on architectural and CAD scenes (van_gogh_room 0.86, the bundled scene
 0.90, cad_adis16480 0.99 of sweep SAH's cost) and on the 80-triangle icosphere, but
-loses by 6-12% on scanned meshes and spheres; the scene size cannot tell them apart, and
+loses by 4-9% on scanned meshes and spheres even with its sweep SAH top
+(builders/ploc.py; up to 4096 triangles that top, when kept, is the whole tree, so
+"high" then builds nearly the same tree twice); the scene size cannot tell them apart, and
 either builder alone would be dominated on some of them. PLOC is never picked alone: on
 the icosphere curve binned SAH has the lower SAH from 320 triangles up and builds about
 as fast (ahead or behind by run-to-run noise at 1.3M), and "high" already tries PLOC."""
