@@ -295,12 +295,12 @@ def test_ploc_sah_top_matches_numpy_reference(device, scene, monkeypatch):
     root = _area(lo.min(0), hi.max(0))
     plain = (below + _reference_ploc(L, H, 8)[0] - _area(L, H).sum()) / root
     swept = (below + _reference_sweep_areas(L, H, C)) / root
-    got = bvhcl.build(mesh, method="ploc", leaf_size=1, max_leaf_size=1)
+    got = bvhcl.build(mesh, method="ploc", radius=8, leaf_size=1, max_leaf_size=1)
     check_contract(got, mesh)
     assert got.stats()["sah"] == pytest.approx(min(plain, swept), rel=1e-4)
     assert swept < plain        # both scenes: the sweep's top is the cheaper one
     monkeypatch.setattr(ploc, "SAH_TOP", False)
-    assert bvhcl.build(mesh, method="ploc", leaf_size=1,
+    assert bvhcl.build(mesh, method="ploc", radius=8, leaf_size=1,
                        max_leaf_size=1).stats()["sah"] == pytest.approx(plain, rel=1e-6)
 
 
@@ -308,18 +308,18 @@ def test_ploc_sah_top_not_kept_where_too_deep(monkeypatch):
     """A sweep top that makes the tree deeper than traversal goes (here: than a lowered
     limit) is not kept where PLOC's own is shallower; a deeper one within the limit,
     or one no deeper than PLOC's, is. This scene's sweep top over 64 clusters is
-    cheaper and one level deeper than PLOC's."""
+    cheaper and one level deeper than PLOC's (radius 8)."""
     from bvhcl.builders import ploc
     mesh = scenes.random_soup(1000, seed=1, size=0.01)
     monkeypatch.setattr(ploc, "TAIL", 64)
     monkeypatch.setattr(ploc, "SAH_TOP", False)
-    plain = bvhcl.build(mesh, method="ploc")
+    plain = bvhcl.build(mesh, method="ploc", radius=8)
     monkeypatch.setattr(ploc, "SAH_TOP", True)
-    topped = bvhcl.build(mesh, method="ploc")
+    topped = bvhcl.build(mesh, method="ploc", radius=8)
     assert topped.stats()["sah"] < plain.stats()["sah"] and topped.depth == plain.depth + 1
     for limit, want in ((topped.depth, topped), (plain.depth, plain), (1, plain)):
         monkeypatch.setattr(ploc, "MAX_DEPTH", limit)
-        got = bvhcl.build(mesh, method="ploc")
+        got = bvhcl.build(mesh, method="ploc", radius=8)
         assert got.nodes.tobytes() == want.nodes.tobytes(), limit
 
 

@@ -6,9 +6,13 @@ merge and a prefix scan of per-chunk counts compacts the survivors. Each merge a
 node's bounds, count, SAH cost and leaf-collapse decision (kernels/bottom_up.h), so
 finalize skips its bottom-up pass and only lays the tree out.
 
-Options: radius (8), 1..64: search window on either side. Measured on the large shared
-meshes (bench/bench_lbvh_ploc.py, plot bench/results/ploc_radius.png): 16 lowers the
-SAH by 0-2.5% for 1.3-2x the build time, 4 raises it by 1-3%; 8 is the default.
+Options: radius (16), 1..64: search window on either side. Measured with the sweep SAH
+top below (bench/bench_lbvh_ploc.py, plot bench/results/ploc_radius.png; builds
+interleaved in one process): 16 against 8 lowers the SAH of the architectural scenes by
+1-3% (Sponza 0.886 -> 0.863 of sweep SAH, Vianney house 0.990 -> 0.980, engine_2cylinder
+1.034 -> 1.012: below binned SAH's 1.011, 0.989, 1.013 on all three only from 16) and
+leaves the scanned meshes within +-0.5%, for 1.1-1.3x the build time; 32 gains another
+0-1% for ~1.3x more; 4 raises the SAH by 1-3%.
 morton_bits (30): the initial order, as for LBVH.
 
 Host round trips: the live count stays on the device; the host queues `SYNC_EVERY`
@@ -57,8 +61,8 @@ def check_radius(radius):
 
 
 @register("ploc", "parallel locally-ordered clustering over Morton order (SAH-like quality)",
-          radius=8, morton_bits=30)
-def build_ploc(geom, policy, cost, timer, radius=8, morton_bits=30):
+          radius=16, morton_bits=30)
+def build_ploc(geom, policy, cost, timer, radius=16, morton_bits=30):
     radius = check_radius(radius)
     dev, n = geom.dev, geom.n
     _, order = sorted_morton(geom, morton_bits, timer)
