@@ -340,15 +340,21 @@ def test_ploc_sah_top_never_costs_more(monkeypatch):
         assert (with_top.nodes.tobytes() == plain.nodes.tobytes()) == keeps_ploc, mesh.n_faces
 
 
+def _nested_triangles(n, ratio):
+    """n right triangles sharing a corner, each `ratio` times the last and 1e-3 above
+    it: PLOC merges one of them per level."""
+    s = ratio ** np.arange(n)
+    base = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float64)
+    tri = base[None] * s[:, None, None] + np.array([0, 0, 1e-3]) * np.arange(n)[:, None, None]
+    return bvhcl.Mesh.from_triangles(tri)
+
+
 def test_ploc_sah_top_replaces_a_top_too_deep_to_trace():
     """PLOC's own top over 300 nested triangles is cheaper but 299 levels deep, beyond
     traversal's 255; the sweep's (17 levels) is kept instead, so the build needs no
     fallback to binned SAH."""
-    n, r = 300, 1.05
-    s = r ** np.arange(n)
-    base = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float64)
-    tri = base[None] * s[:, None, None] + np.array([0, 0, 1e-3]) * np.arange(n)[:, None, None]
-    mesh = bvhcl.Mesh.from_triangles(tri)
+    n = 300
+    mesh = _nested_triangles(n, 1.05)
     with warnings.catch_warnings():
         warnings.simplefilter("error")            # no depth fallback warning
         bvh = bvhcl.build(mesh, method="ploc", leaf_size=1, max_leaf_size=1)
@@ -434,11 +440,8 @@ def test_ploc_too_deep_to_trace_falls_back(monkeypatch):
     # than traversal goes; build() warns and builds with binned SAH instead. (With its
     # sweep SAH top, which covers all 600 here, PLOC itself makes a depth-13 tree.)
     from bvhcl.builders import ploc
-    n, r = 600, 1.02
-    s = r ** np.arange(n)
-    base = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float64)
-    tri = base[None] * s[:, None, None] + np.array([0, 0, 1e-3]) * np.arange(n)[:, None, None]
-    mesh = bvhcl.Mesh.from_triangles(tri)
+    n = 600
+    mesh = _nested_triangles(n, 1.02)
     with_top = bvhcl.build(mesh, method="ploc")
     monkeypatch.setattr(ploc, "SAH_TOP", False)
     with pytest.warns(RuntimeWarning, match="depth .* exceeds the traversal's limit 255"):
