@@ -277,8 +277,8 @@ inline void sah_top(uint m, global const uint *cl_node, global const Box *cl_box
         global const ulong *sorted = sort_keys_global(keys, ktmp, m);
         for (uint k = 0; k < m; ++k) idx[a * m + k] = (uint)sorted[k];
     }
-    uint sp = 0, next_slot = 1;
-    stack[0] = 0; stack[1] = m; stack[2] = 0; sp = 1;
+    uint sp = 1, next_slot = 1;          /* the root: clusters [0, m) into slot 0 */
+    stack[0] = 0; stack[1] = m; stack[2] = 0;
     while (sp) {
         --sp;
         uint b = stack[3 * sp], e = stack[3 * sp + 1], slot = stack[3 * sp + 2];

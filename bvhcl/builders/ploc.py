@@ -25,12 +25,13 @@ last ~25 iterations would otherwise cost ~5 launches each for little work.
 The top both ways (SAH_TOP): that launch also builds the top over those clusters by a
 top-down sweep SAH (each cluster a primitive with its box and triangle count) and keeps
 whichever of the two tops costs less (bottom-up SAH with the leaf collapse; ties keep
-PLOC's; a sweep top that would make the tree deeper than traversal goes, MAX_DEPTH, is
-kept only if PLOC's is no shallower). Merging by area places the top levels of closed scanned surfaces badly and of
-architectural scenes well: with TAIL = 4096 the SAH against sweep_sah falls from
-1.12 to 1.05 on fandisk, 1.12 to 1.07 on the bunny and lucy, 1.13 to 1.09 on
-turbine_blade, and Sponza, Van Gogh room, Vianney house keep PLOC's (0.886, 0.857,
-0.990); a plain numpy PLOC topped the same way gives the same costs (tests). It costs
+PLOC's), or the sweep's where PLOC's would make the tree deeper than traversal goes
+(MAX_DEPTH), but never a sweep top that is itself too deep and deeper than PLOC's.
+Merging by area places the top levels of closed scanned surfaces badly and those of
+architectural scenes well: at radius 16 the SAH against sweep_sah falls from 1.125 to
+1.041 on fandisk, 1.105 to 1.065 on the bunny, 1.111 to 1.060 on lucy, 1.131 to 1.086
+on turbine_blade, while Sponza, Van Gogh room and Vianney house keep PLOC's top (0.863,
+0.837, 0.980); a numpy PLOC topped the same way gives the same costs (tests). It costs
 the launch ~1.3 ms on the bunny; TAIL 2048 saves ~0.7 ms for ~1% more SAH there,
 8192 costs ~1.5 ms more for ~1.5% less."""
 from __future__ import annotations
@@ -103,6 +104,8 @@ def build_ploc(geom, policy, cost, timer, radius=16, morton_bits=30):
         m = live
     if m > 1:
         top = max(2, m) if SAH_TOP else 2
+        # kernels/ploc.cl sah_top's scratch: keys, ktmp, idx (3 per cluster), side, rcost,
+        # stack (3 per cluster); its tree: td_raw, td_box, td_meta
         scratch = (dev.empty(8 * top), dev.empty(8 * top), dev.empty(12 * top),
                    dev.empty(4 * top), dev.empty(4 * top), dev.empty(12 * top),
                    dev.empty(8 * top), dev.empty(32 * top), dev.empty(8 * top))
