@@ -61,8 +61,9 @@ inline uint bin_of(float c, float lo, float scale, uint nbins)
 
 /* bin_of on all three axes at once, offset to each axis' bins (axis a: a * nbins + k):
  * one vector multiply and conversion instead of three scalar ones (the large phase's
- * binning 10.4 -> 8.4 ms on Sponza; the same bins, as the conversion truncates alike
- * and out-of-range or NaN values clamp to 0 either way). */
+ * binning 10.4 -> 8.4 ms on Sponza; the same bins, as the conversion truncates alike;
+ * NaN or out-of-range values, which the conversion leaves to the implementation, only
+ * arise on axes whose scale is 0 and that the split search skips). */
 inline uint4 bins_of(float4 c, float4 lo, float4 scale, uint nbins)
 {
     int4 k = convert_int4((c - lo) * scale);

@@ -244,7 +244,7 @@ inline ulong ploc_pair_key(global const Box *cl_box, int a, int j, float s)   /*
  * (each one a primitive with its box and triangle count), into td_raw / td_box /
  * td_meta at the same raw slots 0 .. m - 2 the PLOC tail would use (root 0, the others
  * in creation order, so children after parents). PLOC's bottom-up merges place the
- * top badly on closed scanned surfaces (the tree 6-11% above sweep SAH, most of it in
+ * top badly on closed scanned surfaces (the tree 8-13% above sweep SAH, most of it in
  * the top ~11 levels: bench/bench_lbvh_ploc.py) and well on architectural scenes
  * (below sweep SAH); ploc_finish builds both and keeps the cheaper.
  * Scratch (m entries each unless said): keys and ktmp (ulong), idx (3m: the clusters

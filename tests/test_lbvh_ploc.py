@@ -172,6 +172,18 @@ def test_ploc_tree_does_not_depend_on_batching(monkeypatch):
         monkeypatch.setattr(ploc, "COMPACT_CHUNKS_MAX", chunks_max)
         got = bvhcl.build(mesh, method="ploc")
         assert got.nodes.tobytes() == want.nodes.tobytes(), (sync, tail, chunk_min, chunks_max)
+    # with the sweep SAH top the tree depends on where the tail starts (SYNC_EVERY,
+    # TAIL) by design, but still not on the compaction's chunks
+    monkeypatch.setattr(ploc, "SAH_TOP", True)
+    monkeypatch.setattr(ploc, "SYNC_EVERY", 3)
+    monkeypatch.setattr(ploc, "TAIL", 4096)
+    want = None
+    for chunk_min, chunks_max in ((256, 512), (1, 512), (7, 3), (1, 100_000)):
+        monkeypatch.setattr(ploc, "COMPACT_CHUNK_MIN", chunk_min)
+        monkeypatch.setattr(ploc, "COMPACT_CHUNKS_MAX", chunks_max)
+        got = bvhcl.build(mesh, method="ploc")
+        want = want or got
+        assert got.nodes.tobytes() == want.nodes.tobytes(), (chunk_min, chunks_max)
 
 
 
@@ -321,6 +333,18 @@ def test_ploc_sah_top_not_kept_where_too_deep(monkeypatch):
         monkeypatch.setattr(ploc, "MAX_DEPTH", limit)
         got = bvhcl.build(mesh, method="ploc", radius=8)
         assert got.nodes.tobytes() == want.nodes.tobytes(), limit
+    # icosphere(4): the sweep's top is cheaper and no deeper than PLOC's, so it stays
+    # even where both are beyond the limit
+    mesh = scenes.icosphere(4)
+    monkeypatch.setattr(ploc, "TAIL", 4096)
+    monkeypatch.setattr(ploc, "MAX_DEPTH", 255)
+    topped = bvhcl.build(mesh, method="ploc")
+    monkeypatch.setattr(ploc, "SAH_TOP", False)
+    plain = bvhcl.build(mesh, method="ploc")
+    monkeypatch.setattr(ploc, "SAH_TOP", True)
+    assert topped.stats()["sah"] < plain.stats()["sah"] and topped.depth <= plain.depth
+    monkeypatch.setattr(ploc, "MAX_DEPTH", 1)
+    assert bvhcl.build(mesh, method="ploc").nodes.tobytes() == topped.nodes.tobytes()
 
 
 def test_ploc_sah_top_never_costs_more(monkeypatch):

@@ -8,14 +8,15 @@ fraction of its time; sweep SAH (the exact reference) costs ~1.5-4x binned SAH's
 acceptable up to ~300k triangles.
 
 "high" builds two trees and keeps the one of lower SAH: PLOC builds faster than sweep SAH
-and beats its SAH on architectural and CAD scenes (van_gogh_room 0.86, the bundled scene
-0.90, cad_adis16480 0.99 of sweep SAH's cost) and on the 80-triangle icosphere, but
-loses by 4-9% on scanned meshes and spheres even with its sweep SAH top
-(builders/ploc.py; up to 4096 triangles that top, when kept, is the whole tree, so
-"high" then builds nearly the same tree twice); the scene size cannot tell them apart, and
-either builder alone would be dominated on some of them. PLOC is never picked alone: on
-the icosphere curve binned SAH has the lower SAH from 320 triangles up and builds about
-as fast (ahead or behind by run-to-run noise at 1.3M), and "high" already tries PLOC."""
+and beats its SAH on architectural and CAD scenes (van_gogh_room 0.837, the bundled scene
+0.889, cad_adis16480 0.978 of sweep SAH's cost) and on the 80-triangle icosphere, but
+loses by 1-9% on the larger scanned meshes and spheres even with its sweep SAH top
+(builders/ploc.py); the scene size cannot tell them apart, and either builder alone
+would be dominated on some of them. PLOC is never picked alone: up to 4096 triangles
+its sweep SAH top covers the whole tree (the two then give about the same tree, so
+"high" builds it twice there: a few ms), and from 5120 up binned SAH has the lower SAH on
+the icosphere curve and builds about as fast (ahead or behind by run-to-run noise at
+1.3M), and "high" already tries PLOC."""
 from __future__ import annotations
 
 QUALITIES = ("fast", "balanced", "high")

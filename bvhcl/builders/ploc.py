@@ -7,12 +7,13 @@ node's bounds, count, SAH cost and leaf-collapse decision (kernels/bottom_up.h),
 finalize skips its bottom-up pass and only lays the tree out.
 
 Options: radius (16), 1..64: search window on either side. Measured with the sweep SAH
-top below (bench/bench_lbvh_ploc.py, plot bench/results/ploc_radius.png; builds
+top below (bench/bench_lbvh_ploc.py, plot bench/results/ploc_radius.png; build times
 interleaved in one process): 16 against 8 lowers the SAH of the architectural scenes by
 1-3% (Sponza 0.886 -> 0.863 of sweep SAH, Vianney house 0.990 -> 0.980, engine_2cylinder
-1.034 -> 1.012: below binned SAH's 1.011, 0.989, 1.013 on all three only from 16) and
-leaves the scanned meshes within +-0.5%, for 1.1-1.3x the build time; 32 gains another
-0-1% for ~1.3x more; 4 raises the SAH by 1-3%.
+1.034 -> 1.012: below binned SAH's 1.011, 0.989, 1.013 on all three only from 16) and of
+the scanned meshes by 0-1% (lucy 1.070 -> 1.060, turbine_blade 1.087 -> 1.086), for
+1.1-1.3x the build time; 32 against 16 moves the SAH by -1.3..+0.3% for 1.3-1.5x the
+time; 4 against 8 raises it by 0.4-3.4%.
 morton_bits (30): the initial order, as for LBVH.
 
 Host round trips: the live count stays on the device; the host queues `SYNC_EVERY`
@@ -32,8 +33,8 @@ architectural scenes well: at radius 16 the SAH against sweep_sah falls from 1.1
 1.041 on fandisk, 1.105 to 1.065 on the bunny, 1.111 to 1.060 on lucy, 1.131 to 1.086
 on turbine_blade, while Sponza, Van Gogh room and Vianney house keep PLOC's top (0.863,
 0.837, 0.980); a numpy PLOC topped the same way gives the same costs (tests). It costs
-the launch ~1.3 ms on the bunny; TAIL 2048 saves ~0.7 ms for ~1% more SAH there,
-8192 costs ~1.5 ms more for ~1.5% less."""
+the launch ~1.3 ms on the bunny; TAIL 2048 saves ~0.7 ms for 0.8% more SAH there,
+8192 costs ~1.5 ms more for 1.1% less."""
 from __future__ import annotations
 
 import numpy as np
