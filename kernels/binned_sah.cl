@@ -85,7 +85,7 @@ inline uint spread_index(uint g, uint size)
     r = ((r >> 4) & 0x0F0F0F0Fu) | ((r & 0x0F0F0F0Fu) << 4);
     r = ((r >> 8) & 0x00FF00FFu) | ((r & 0x00FF00FFu) << 8);
     r = (r >> 16) | (r << 16);
-    return size > 1u ? r >> (32u - (31u - clz(size))) : 0u;
+    return size > 1u ? r >> (32u - (31u - clz32(size))) : 0u;
 }
 
 /* Cheaper, or as cheap and more balanced (equal costs then split near the median). */

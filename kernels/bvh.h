@@ -32,6 +32,32 @@ inline float4 vmax4(float4 a, float4 b) { return a > b ? a : b; }
 #define ALWAYS_INLINE inline
 #endif
 
+/* Count of leading zero bits (OpenCL's clz, 32 or 64 for 0): PoCL 3.0 emits the clz
+ * builtin as an out-of-line call, ~4 a step of the LBVH walk; clang's builtin is one
+ * lzcnt (undefined for 0, hence the test). Only for x86-64 (PoCL's CPU devices):
+ * Oclgrind cannot run the llvm.ctlz it becomes, and other compilers keep clz. */
+#if defined(__clang__) && defined(__has_builtin) && defined(__x86_64__)
+#if __has_builtin(__builtin_clz) && __has_builtin(__builtin_clzl)
+#define BVHCL_CLANG_CLZ 1
+#endif
+#endif
+inline uint clz32(uint x)
+{
+#ifdef BVHCL_CLANG_CLZ
+    return x ? (uint)__builtin_clz(x) : 32u;
+#else
+    return clz(x);
+#endif
+}
+inline uint clz64(ulong x)
+{
+#ifdef BVHCL_CLANG_CLZ
+    return x ? (uint)__builtin_clzl(x) : 64u;
+#else
+    return (uint)clz(x);
+#endif
+}
+
 /* Stores to write-once streams that no kernel reads back soon (the leaf-ordered
  * triangles, per-primitive bounds): clang's non-temporal store, on x86 a streaming store
  * that skips reading each cache line in before overwriting it (a 63 MB triangle

@@ -17,12 +17,21 @@
 #if __OPENCL_C_VERSION__ >= 200 && (__OPENCL_C_VERSION__ < 300 || \
     (defined(__opencl_c_atomic_order_acq_rel) && defined(__opencl_c_atomic_scope_device)))
 #define HANDOFF_ACQ_REL 1
+/* PoCL 3.0 emits atomic_fetch_add_explicit as an out-of-line call, one per node a walk
+ * climbs; clang's __atomic_fetch_add with __ATOMIC_ACQ_REL is the same acq_rel
+ * read-modify-write at a wider (system) scope, inline: on x86 the same lock xadd
+ * (icosphere(8)'s LBVH walk 18.1 -> 16.7 ms). Only where measured: clang for x86-64. */
+#if defined(__clang__) && defined(__x86_64__)
+#define HANDOFF_CLANG_ATOMIC 1
+#endif
 #endif
 
 /* The value of *counter before this arrival: 0 for the first child, 1 for the second. */
 inline uint handoff_arrive(global uint *counter)
 {
-#ifdef HANDOFF_ACQ_REL
+#if defined(HANDOFF_ACQ_REL) && defined(HANDOFF_CLANG_ATOMIC)
+    return __atomic_fetch_add((volatile global uint *)counter, 1u, __ATOMIC_ACQ_REL);
+#elif defined(HANDOFF_ACQ_REL)
     return atomic_fetch_add_explicit((volatile global atomic_uint *)counter, 1u,
                                      memory_order_acq_rel, memory_scope_device);
 #else

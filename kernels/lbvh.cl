@@ -14,9 +14,11 @@
 #if MORTON_BITS > 32
 typedef ulong morton_t;
 #define CODE_WIDTH 64
+#define CODE_CLZ clz64
 #else
 typedef uint morton_t;
 #define CODE_WIDTH 32
+#define CODE_CLZ clz32
 #endif
 
 /* Length of the common prefix of keys i and j (code, then position); -1 outside.
@@ -25,8 +27,8 @@ inline int lbvh_delta(global const morton_t *codes, int n, morton_t a, int i, in
 {
     if (j < 0 || j >= n) return -1;
     morton_t b = codes[j];
-    if (a != b) return (int)clz(a ^ b);
-    return CODE_WIDTH + (int)clz((uint)i ^ (uint)j);
+    if (a != b) return (int)CODE_CLZ(a ^ b);
+    return CODE_WIDTH + (int)clz32((uint)i ^ (uint)j);
 }
 
 kernel void lbvh_karras(global const morton_t *codes, uint n_, global uint2 *raw)
@@ -71,8 +73,8 @@ kernel void lbvh_karras(global const morton_t *codes, uint n_, global uint2 *raw
 inline int split_delta(global const morton_t *codes, int k)
 {
     morton_t a = codes[k], b = codes[k + 1];
-    if (a != b) return (int)clz(a ^ b);
-    return CODE_WIDTH + (int)clz((uint)k ^ (uint)(k + 1));
+    if (a != b) return (int)CODE_CLZ(a ^ b);
+    return CODE_WIDTH + (int)clz32((uint)k ^ (uint)(k + 1));
 }
 
 /* Whether the node over keys [l, r] (not the root) is its parent's left child: its
