@@ -26,8 +26,10 @@ inline void store_box(global Node *nd, float4 lo, float4 hi)
  * first) and (hi, count); whole-float4 loads and stores (the w lanes carried through
  * untouched) are ~2x faster on PoCL than per-field ones. Through handoff.h because
  * refit_walk passes nodes between work-items (plain accesses under OpenCL C 2.0+; a
- * plain read of the w lanes would race the parent's atomic read under 1.2). */
-inline void refit_inner_node(global float4 *n4, uint k)
+ * plain read of the w lanes would race the parent's atomic read under 1.2). Forced
+ * inline, as leaf_box: left as calls, they cost refit_walk ~6% (11.0 -> 10.3 ms on
+ * icosphere(8), interleaved). */
+ALWAYS_INLINE void refit_inner_node(global float4 *n4, uint k)
 {
     float4 a = handoff_load_float4(n4 + 2 * k), b = handoff_load_float4(n4 + 2 * k + 1);
     uint c = as_uint(a.w);
@@ -57,9 +59,9 @@ inline void gather_slot(uint s, global const float *vertices, global const uint 
 
 /* The box of the leaf holding slots [first, first + count), regathering their
  * triangles. */
-inline void leaf_box(uint first, uint count, global const float *vertices,
-                     global const uint *slot_faces, float ts, global float *tri8, float4 *lo,
-                     float4 *hi)
+ALWAYS_INLINE void leaf_box(uint first, uint count, global const float *vertices,
+                            global const uint *slot_faces, float ts, global float *tri8,
+                            float4 *lo, float4 *hi)
 {
     *lo = (float4)(INFINITY);
     *hi = (float4)(-INFINITY);
