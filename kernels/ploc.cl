@@ -109,7 +109,7 @@ kernel void ploc_nearest(global const Box *cl_box, global const uint *state, uin
         float8 ax = (float8)(lx[la]), ay = (float8)(ly[la]), az = (float8)(lz[la]);
         float8 bx = (float8)(hx[la]), by = (float8)(hy[la]), bz = (float8)(hz[la]);
         ulong odd = (ulong)(a & 1) << 1;                /* min(a, j) = a */
-        ulong fwd = ~0ul;
+        ulong8 fwd8 = (ulong8)(~0ul);     /* a's forward candidates, reduced once */
         for (int blk = 0; blk < RB; blk += 8) {
             int o = la + 1 + blk;
             float8 ex = vmax8(bx, ld8f(hx + o)) - vmin8(ax, ld8f(lx + o));
@@ -120,14 +120,14 @@ kernel void ploc_nearest(global const Box *cl_box, global const uint *state, uin
             long8 ok = convert_long8((t <= RADIUS) & ((a + t) < w1));
             ulong8 key = (convert_ulong8(as_uint8(d)) << 32) | convert_ulong8(t << 2) | odd;
             key = ok ? key : (ulong8)(~0ul);
-            ulong4 m4 = OP_MIN(key.lo, key.hi);
-            ulong2 m2 = OP_MIN(m4.lo, m4.hi);
-            ulong m1 = OP_MIN(m2.x, m2.y) | 1ul;         /* j = a + t above a */
-            fwd = OP_MIN(fwd, m1);
+            fwd8 = OP_MIN(fwd8, key);
             int slot = RB + a - c0 + 1 + blk;           /* a below j = a + t */
             ulong8 old = ld8ul(best + slot);
             st8ul(best + slot, OP_MIN(old, key));
         }
+        ulong4 f4 = OP_MIN(fwd8.lo, fwd8.hi);
+        ulong2 f2 = OP_MIN(f4.lo, f4.hi);
+        ulong fwd = OP_MIN(f2.x, f2.y) | 1ul;          /* j = a + t above a */
         if (a >= c0) best[RB + a - c0] = OP_MIN(best[RB + a - c0], fwd);
     }
     for (int i = c0; i < c1; ++i) {
