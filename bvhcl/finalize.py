@@ -41,11 +41,10 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
              timer: Timer) -> Finalized:
     dev, n_raw = geom.dev, tree.n_raw
     ks = dev.kernels("finalize.cl")
-    bu, parent = tree.bottom_up, None
-    if bu is None or not tree.contiguous:       # the breadth-first emit walks parents too
+    bu = tree.bottom_up
+    if bu is None:
         parent = dev.empty(4 * n_raw)
         dev.run(ks["raw_parents"], n_raw, tree.raw, n_raw, parent, timer=timer, stage="finalize")
-    if bu is None:
         visits = dev.zeros(4 * n_raw)
         bu = BottomUp(dev, n_raw)
         in_order = tree.boxes_in_order is not None
@@ -56,7 +55,7 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
     if tree.contiguous:
         nodes, n_nodes, prims, depth = _emit_range(geom, tree, bu, ks, timer)
     else:
-        nodes, n_nodes, prims, depth = _emit_breadth_first(geom, tree, bu, parent, ks, timer)
+        nodes, n_nodes, prims, depth = _emit_breadth_first(geom, tree, bu, ks, timer)
     tris = gather_triangles(dev, geom, prims, timer)
     # the nodes are read back only when the host looks at them (bvhcl.synced: 28 MB and
     # ~6.6 ms for icosphere(8), ~7% of an LBVH build, which a build-and-trace never
@@ -100,7 +99,7 @@ EMIT_RUN_MAX = 4096     # levels this small run in one work-group (<= finalize.c
 EMIT_RUN_WG = 256
 
 
-def _emit_breadth_first(geom, tree, bu, parent, ks, timer):
+def _emit_breadth_first(geom, tree, bu, ks, timer):
     """Level by level from the root; consecutive levels of at most EMIT_RUN_MAX nodes
     (the top and the tail) in one launch of emit_levels_run, one read after each run,
     the wider levels one launch set and one read each."""
@@ -114,7 +113,7 @@ def _emit_breadth_first(geom, tree, bu, parent, ks, timer):
     state = dev.empty(16)
     dev.seed((fr[0], st[0]), (0, 0))
     base, nf, levels, which = 0, 1, 0, 0
-    common = (tree.raw, bu.meta, parent, bu.box, tree.prim_order, nodes, prims)
+    common = (tree.raw, bu.meta, bu.box, tree.prim_order, nodes, prims)
     while nf:
         if nf <= EMIT_RUN_MAX:
             dev.run(ks["emit_levels_run"], EMIT_RUN_WG, EMIT_RUN_MAX, nf, base, levels, which,
