@@ -459,6 +459,22 @@ def test_builder_bottom_up_equals_finalize(method, scene, monkeypatch):
             assert (g == w).all(), (std, name, int(np.flatnonzero(g != w)[0]))
 
 
+@pytest.mark.parametrize("chain", [False, True])
+def test_ploc_largest_leaves(chain, monkeypatch):
+    """Leaves of up to MAX_LEAF (64) primitives: the breadth-first emit copies a leaf's
+    primitives keeping its pending right children on a 64-entry stack, deepest where a
+    leaf is a chain of merges (nested triangles, PLOC's own top)."""
+    from bvhcl.builders import ploc
+    if chain:
+        monkeypatch.setattr(ploc, "SAH_TOP", False)
+        mesh = _nested_triangles(200, 1.02)
+    else:
+        mesh = scenes.random_soup(3000, seed=6)
+    bvh = bvhcl.build(mesh, method="ploc", leaf_size=64, max_leaf_size=64)
+    check_build(bvh, mesh, n_random=500, camera=8)
+    assert bvh.stats()["leaf_size_max"] <= 64
+
+
 def test_ploc_too_deep_to_trace_falls_back(monkeypatch):
     # nested triangles sharing a corner: PLOC merges one per level (depth ~590), deeper
     # than traversal goes; build() warns and builds with binned SAH instead. (With its
