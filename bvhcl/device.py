@@ -297,6 +297,20 @@ class Device:
             cl.enqueue_copy(self.queue, out, buf)
         return out
 
+    def read_all(self, *reads) -> list:
+        """Several reads, (buffer, dtype, count) each, as arrays with one wait: all but the
+        last are non-blocking, the last blocks and, the queue being in order, ends after
+        them; their events are waited on too (a dropped non-blocking event would wait
+        on its own). Every host sync costs ~90 us on PoCL."""
+        outs = [np.empty(count, dtype=dtype) for _, dtype, count in reads]
+        pending = [cl.enqueue_copy(self.queue, out, buf, is_blocking=False)
+                   for out, (buf, _, count) in zip(outs[:-1], reads[:-1]) if count]
+        if reads and reads[-1][2]:
+            cl.enqueue_copy(self.queue, outs[-1], reads[-1][0])
+        for ev in pending:
+            ev.wait()
+        return outs
+
     def read_scalar(self, buf: cl.Buffer, dtype=np.uint32):
         out = np.empty(1, dtype=dtype)
         cl.enqueue_copy(self.queue, out, buf)

@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import pyopencl as cl
 
 from .builders import BottomUp, LeafPolicy, RawTree, collapse_rule
 from .cost import CostModel
@@ -59,13 +58,8 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
     tris = gather_triangles(dev, geom, prims, timer)
     # the nodes are read back only when the host looks at them (bvhcl.synced: 28 MB and
     # ~6.6 ms for icosphere(8), ~7% of an LBVH build, which a build-and-trace never
-    # needs); the root for the triangles' units, and the leaf order, now. One wait for
-    # both reads (a dropped non-blocking event would wait on its own).
-    root = np.empty(1, NODE_DTYPE)
-    host_prims = np.empty(geom.n, np.uint32)
-    pending = cl.enqueue_copy(dev.queue, root, nodes, is_blocking=False)
-    cl.enqueue_copy(dev.queue, host_prims, prims)
-    pending.wait()
+    # needs); the root for the triangles' units, and the leaf order, now, in one wait.
+    root, host_prims = dev.read_all((nodes, NODE_DTYPE, 1), (prims, np.uint32, geom.n))
     scale = tri_scale(root["lo"][0], root["hi"][0]) if n_nodes else 1.0
     scale_triangles(dev, tris, geom.n, scale, timer)
     return Finalized(n_nodes, host_prims, nodes, prims, tris, depth, scale)

@@ -172,12 +172,8 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
         dev.run(ks["expand_tasks"], cap_f, n_level, f[0][1], f[0][2], f[0][3], TASK_SIZE,
                 tasks[0], tasks[1], tasks[2], timer=timer, stage="setup")
 
-    # one wait for both counts (in-order queue: the blocking read ends after the other)
-    counts = np.empty(2, np.uint32)
-    pending = cl.enqueue_copy(dev.queue, counts[0:1], n_small, is_blocking=False)
-    cl.enqueue_copy(dev.queue, counts[1:2], next_node)
-    pending.wait()
-    n_small, next_node = int(counts[0]), int(counts[1])
+    n_small, next_node = (int(c[0]) for c in dev.read_all((n_small, np.uint32, 1),
+                                                          (next_node, np.uint32, 1)))
     n_desc = dev.empty(4 * n_small)
     dev.run(ks["build_small"], n_small, n_small, *sm_bufs[:3], sm_cb, sm_bufs[3], rec[0], rec[1],
             prim_order, policy.leaf_size, policy.max_leaf_size, ct, ci, DEPTH_GUARD, root_box,
