@@ -352,32 +352,44 @@ inline bool sah_top_wins(float td_cost, uint td_height, float ploc_cost, uint pl
            (td_height <= max_height || td_height <= ploc_height);
 }
 
-kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint2 *cl_meta,
-                        global uint *state, global uint *nn, global uint2 *raw,
-                        global Box *node_box,
+/* The tail, as two work-groups of one work-item each, so the two tops are built on two
+ * cores at once: work-item 0 runs the remaining PLOC iterations (the first reads the
+ * cluster arrays, the others its own output in place, so the cluster arrays stay as
+ * sah_top reads them), work-item 1 the sweep top (with_sah_top). ploc_choose then keeps
+ * one of them. Both tops fill raw slots 0 .. m - 2 (state[1] == m - 1 here): PLOC's in
+ * raw, node_box and meta, the sweep's in td_raw, td_box and td_meta. */
+kernel void ploc_finish(global const uint *cl_node, global const Box *cl_box,
+                        global const uint2 *cl_meta, global const uint *state,
+                        global uint *out_node, global Box *out_box, global uint2 *out_meta,
+                        global uint *nn, global uint2 *raw, global Box *node_box,
                         global uint2 *meta, uint with_sah_top, global ulong *keys,
                         global ulong *ktmp, global uint *idx, global uint *side,
                         global float *rcost, global uint *stack, global uint2 *td_raw,
-                        global Box *td_box, global uint2 *td_meta, uint max_height,
+                        global Box *td_box, global uint2 *td_meta,
                         float trav_cost, float isect_cost,
                         uint leaf_size, uint max_leaf_size, uint do_collapse,
                         float area_scale)
 {
     CollapseRule cm = {trav_cost, isect_cost, leaf_size, max_leaf_size, do_collapse,
                        area_scale};
-    if (get_global_id(0) != 0) return;
     int m = (int)state[0];
+    if (get_global_id(0) == 1) {
+        if (with_sah_top)
+            sah_top((uint)m, cl_node, cl_box, node_box, meta, keys, ktmp, idx, side, rcost,
+                    stack, td_raw, td_box, td_meta, cm);
+        return;
+    }
+    if (get_global_id(0) != 0) return;
     uint next = state[1];
-    uint m_top = (uint)m;      /* both tops fill raw slots 0 .. m_top - 2 (next == m_top - 1) */
-    if (with_sah_top)
-        sah_top(m_top, cl_node, cl_box, node_box, meta, keys, ktmp, idx, side, rcost, stack,
-                td_raw, td_box, td_meta, cm);
+    global const uint *src_node = cl_node;
+    global const Box *src_box = cl_box;
+    global const uint2 *src_meta = cl_meta;
     while (m > 1) {
         for (int i = 0; i < m; ++i) {
             ulong best = ~0ul;
             for (int t = 1; t <= RADIUS; ++t) {
-                if (i - t >= 0) { ulong k = ploc_pair_key(cl_box, i - t, i, area_scale); best = OP_MIN(best, k); }
-                if (i + t < m) { ulong k = ploc_pair_key(cl_box, i, i + t, area_scale) | 1ul; best = OP_MIN(best, k); }
+                if (i - t >= 0) { ulong k = ploc_pair_key(src_box, i - t, i, area_scale); best = OP_MIN(best, k); }
+                if (i + t < m) { ulong k = ploc_pair_key(src_box, i, i + t, area_scale) | 1ul; best = OP_MIN(best, k); }
             }
             int t = (int)((best >> 2) & 0x3FFFFFFFul);
             nn[i] = (uint)((best & 1ul) ? i + t : i - t);
@@ -395,23 +407,31 @@ kernel void ploc_finish(global uint *cl_node, global Box *cl_box, global uint2 *
             uint mutual = nn[j] == (uint)i;
             if (mutual && (uint)i > j) continue;
             uint node = mutual ? next - 1 - rank++ : 0u;
-            emit_cluster((uint)i, mutual ? j : INVALID_INDEX, node, (uint)w, cl_node, cl_box,
-                         cl_meta, raw, cl_node, cl_box, cl_meta, node_box, meta, cm);
+            emit_cluster((uint)i, mutual ? j : INVALID_INDEX, node, (uint)w, src_node, src_box,
+                         src_meta, raw, out_node, out_box, out_meta, node_box, meta, cm);
             ++w;
         }
         next -= rank;
         m = w;
+        src_node = out_node; src_box = out_box; src_meta = out_meta;
     }
-    /* The sweep's top where strictly cheaper (ties keep PLOC's) or where PLOC's makes
-     * the tree deeper than traversal goes; never where the sweep's would be too deep
-     * and deeper than PLOC's. */
-    if (with_sah_top && sah_top_wins(td_box[0].lo.w, td_meta[0].y & ~IS_LEAF,
-                                     node_box[0].lo.w, meta[0].y & ~IS_LEAF, max_height))
+}
+
+/* After ploc_finish: the sweep's top where strictly cheaper (ties keep PLOC's) or where
+ * PLOC's makes the tree deeper than traversal goes; never where the sweep's would be
+ * too deep and deeper than PLOC's. */
+kernel void ploc_choose(global const uint *state, global uint2 *raw, global Box *node_box,
+                        global uint2 *meta, global const uint2 *td_raw,
+                        global const Box *td_box, global const uint2 *td_meta,
+                        uint max_height)
+{
+    if (get_global_id(0) != 0) return;
+    uint m_top = state[0];
+    if (sah_top_wins(td_box[0].lo.w, td_meta[0].y & ~IS_LEAF, node_box[0].lo.w,
+                     meta[0].y & ~IS_LEAF, max_height))
         for (uint k = 0; k + 1 < m_top; ++k) {
             raw[k] = td_raw[k];
             node_box[k] = td_box[k];
             meta[k] = td_meta[k];
         }
-    state[0] = (uint)m;
-    state[1] = next;
 }
