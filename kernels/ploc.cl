@@ -361,8 +361,8 @@ inline bool sah_top_wins(float td_cost, uint td_height, float ploc_cost, uint pl
 kernel void ploc_finish(global const uint *cl_node, global const Box *cl_box,
                         global const uint2 *cl_meta, global const uint *state,
                         global uint *out_node, global Box *out_box, global uint2 *out_meta,
-                        global uint *nn, global uint2 *raw, global Box *node_box,
-                        global uint2 *meta, uint with_sah_top, global ulong *keys,
+                        global uint *nn, global ulong *best, global uint2 *raw,
+                        global Box *node_box, global uint2 *meta, uint with_sah_top, global ulong *keys,
                         global ulong *ktmp, global uint *idx, global uint *side,
                         global float *rcost, global uint *stack, global uint2 *td_raw,
                         global Box *td_box, global uint2 *td_meta,
@@ -385,14 +385,20 @@ kernel void ploc_finish(global const uint *cl_node, global const Box *cl_box,
     global const Box *src_box = cl_box;
     global const uint2 *src_meta = cl_meta;
     while (m > 1) {
-        for (int i = 0; i < m; ++i) {
-            ulong best = ~0ul;
-            for (int t = 1; t <= RADIUS; ++t) {
-                if (i - t >= 0) { ulong k = ploc_pair_key(src_box, i - t, i, area_scale); best = OP_MIN(best, k); }
-                if (i + t < m) { ulong k = ploc_pair_key(src_box, i, i + t, area_scale) | 1ul; best = OP_MIN(best, k); }
+        /* every pair once, from its lower end: the key is the same from both ends but
+         * for bit 0 (which end is the neighbour) */
+        for (int i = 0; i < m; ++i) best[i] = ~0ul;
+        for (int a = 0; a < m; ++a) {
+            ulong fwd = ~0ul;
+            int t_end = OP_MIN(RADIUS, m - 1 - a);
+            for (int t = 1; t <= t_end; ++t) {
+                ulong k = ploc_pair_key(src_box, a, a + t, area_scale);
+                fwd = OP_MIN(fwd, k);
+                best[a + t] = OP_MIN(best[a + t], k);
             }
-            int t = (int)((best >> 2) & 0x3FFFFFFFul);
-            nn[i] = (uint)((best & 1ul) ? i + t : i - t);
+            ulong k = OP_MIN(best[a], fwd | 1ul);
+            int t = (int)((k >> 2) & 0x3FFFFFFFul);
+            nn[a] = (uint)((k & 1ul) ? a + t : a - t);
         }
         uint merges = 0;
         for (int i = 0; i < m; ++i) {

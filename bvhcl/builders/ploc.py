@@ -112,7 +112,7 @@ def build_ploc(geom, policy, cost, timer, radius=16, morton_bits=30):
                    dev.empty(8 * top), dev.empty(32 * top), dev.empty(8 * top))
         # two work-groups: the PLOC tail and the sweep top on two cores
         dev.run(ks["ploc_finish"], 2, node[0], box[0], meta[0], state[0], node[1], box[1],
-                meta[1], nn, raw, bu.box, bu.meta, SAH_TOP, *scratch, *rule, local=1,
+                meta[1], nn, dev.empty(8 * m), raw, bu.box, bu.meta, SAH_TOP, *scratch, *rule, local=1,
                 timer=timer, stage="ploc")
         if SAH_TOP:
             dev.run(ks["ploc_choose"], 1, state[0], raw, bu.box, bu.meta, *scratch[6:], MAX_DEPTH,
