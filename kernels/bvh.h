@@ -85,6 +85,23 @@ inline uint clz64(ulong x)
 #define STREAM_FENCE() do { } while (0)
 #endif
 
+/* Software prefetch of what a gather reads GATHER_AHEAD items ahead: PoCL runs a
+ * kernel's work-items one after another on a core, so the random reads of successive
+ * items (boxes or faces in Morton or leaf order) otherwise overlap little. Measured
+ * (interleaved in one process): gather_boxes 4.5 -> 3.9 ms and gather_triangles 5.0 ->
+ * 3.9 on icosphere(8), ploc_init 2.0 -> 1.5 on Sponza. Not where the reads are already
+ * near in order (prim_bounds: none), nor for scattered writes (emit_pairs: 1.4x
+ * slower). clang's builtin, a prefetcht0, on x86-64; elsewhere nothing. */
+#if defined(__has_builtin) && defined(__x86_64__)
+#if __has_builtin(__builtin_prefetch)
+#define PREFETCH(p) __builtin_prefetch((const global void *)(p))
+#endif
+#endif
+#ifndef PREFETCH
+#define PREFETCH(p) ((void)0)
+#endif
+#define GATHER_AHEAD 32
+
 /* The device triangle layout, read by both traversals and written by finalize
  * (geometry.cl gather_triangles) and refit.cl: the leaf-ordered triangles in blocks of 8,
  * each block 9 rows of 8 lanes, v0x v0y v0z v1x ... v2z (bvhcl.geometry.tri_blocks;

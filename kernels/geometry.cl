@@ -51,6 +51,7 @@ kernel void gather_boxes(global const Box *boxes, global const uint *prim_order,
 {
     uint k = get_global_id(0);
     if (k < n) {
+        if (k + GATHER_AHEAD < n) PREFETCH(boxes + prim_order[k + GATHER_AHEAD]);
         Box b = boxes[prim_order[k]];
         STREAM_STORE(b.lo, &out[k].lo);
         STREAM_STORE(b.hi, &out[k].hi);
@@ -75,6 +76,14 @@ kernel void gather_triangles(global const float *vertices, global const uint *fa
         uint k = 8 * b + j;
         A[j] = B[j] = C[j] = (float4)(0.0f);
         if (k < n) {
+            /* the face 2 * GATHER_AHEAD items ahead, the corners of the one GATHER_AHEAD ahead */
+            if (k + 2 * GATHER_AHEAD < n) PREFETCH(faces + 3 * prim_order[k + 2 * GATHER_AHEAD]);
+            if (k + GATHER_AHEAD < n) {
+                uint3 g = load_face(faces, prim_order[k + GATHER_AHEAD]);
+                PREFETCH(vertices + 3 * g.x);
+                PREFETCH(vertices + 3 * g.y);
+                PREFETCH(vertices + 3 * g.z);
+            }
             uint3 f = load_face(faces, prim_order[k]);
             A[j] = load_point(vertices, f.x);
             B[j] = load_point(vertices, f.y);

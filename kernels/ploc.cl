@@ -36,6 +36,7 @@ kernel void ploc_init(global const Box *prim_boxes, global const uint *order, ui
     if (i >= n) return;
     raw[n - 1 + i] = (uint2)(RAW_LEAF | i, 1u);
     cl_node[i] = n - 1 + i;
+    if (i + GATHER_AHEAD < n) PREFETCH(prim_boxes + order[i + GATHER_AHEAD]);
     Box b = prim_boxes[order[i]];
     uint2 m;
     leaf_node(&b, &m, i, 1u, isect_cost, area_scale);
