@@ -72,6 +72,26 @@ inline uint4 bins_of(float4 c, float4 lo, float4 scale, uint nbins)
     return as_uint4(k) + (uint4)(0, nbins, 2 * nbins, 0);
 }
 
+/* Records [b, e) into bins[0, 3 nb): nb bins per axis over centroid bounds from clo
+ * (scale s, axis_scale), each bin's count in hi.w (exact below 2^24). Shared by the
+ * large phase's tasks and the small subtrees. (Two interleaved bin sets, against the
+ * chains of consecutive records in the same bin: 1.0-1.1x slower here.) */
+ALWAYS_INLINE void bin_records(global const Box *boxes, uint b, uint e, float4 clo, float4 s,
+                               uint nb, Box *bins)
+{
+    const float4 one = (float4)(0.0f, 0.0f, 0.0f, 1.0f);
+    Box em = box_empty();
+    for (uint k = 0; k < 3 * nb; ++k) bins[k] = em;
+    for (uint p = b; p < e; ++p) {
+        Box x = boxes[p];
+        uint4 kk = bins_of(centre(x), clo, s, nb);
+        x.lo.w = 0.0f; x.hi.w = 0.0f;
+        bins[kk.x].lo = vmin4(bins[kk.x].lo, x.lo); bins[kk.x].hi = vmax4(bins[kk.x].hi, x.hi) + one;
+        bins[kk.y].lo = vmin4(bins[kk.y].lo, x.lo); bins[kk.y].hi = vmax4(bins[kk.y].hi, x.hi) + one;
+        bins[kk.z].lo = vmin4(bins[kk.z].lo, x.lo); bins[kk.z].hi = vmax4(bins[kk.z].hi, x.hi) + one;
+    }
+}
+
 /* The task of work-item g in a launch of a power-of-two size: g with its bits reversed.
  * The per-level launches are sized for a level's capacity and its tasks take the first
  * indices; PoCL hands each thread a contiguous share of a launch's work-groups, so with
@@ -106,20 +126,7 @@ kernel void bin_tasks(global const uint *n_tasks, global const uint *t_node,
     Box cb = f_cb[t_node[t]];
     float4 s = axis_scale(cb, BINS);
     Box bins[3 * BINS];
-    Box e = box_empty();
-    const float4 one = (float4)(0.0f, 0.0f, 0.0f, 1.0f);
-    for (uint k = 0; k < 3 * BINS; ++k) bins[k] = e;
-    uint end = t_end[t];
-    for (uint p = t_begin[t]; p < end; ++p) {
-        Box b = boxes[p];
-        float4 c = centre(b);
-        uint4 kk = bins_of(c, cb.lo, s, BINS);
-        uint k0 = kk.x, k1 = kk.y, k2 = kk.z;
-        b.lo.w = 0.0f; b.hi.w = 0.0f;      /* count in hi.w (exact: tasks < 2^24) */
-        bins[k0].lo = vmin4(bins[k0].lo, b.lo); bins[k0].hi = vmax4(bins[k0].hi, b.hi) + one;
-        bins[k1].lo = vmin4(bins[k1].lo, b.lo); bins[k1].hi = vmax4(bins[k1].hi, b.hi) + one;
-        bins[k2].lo = vmin4(bins[k2].lo, b.lo); bins[k2].hi = vmax4(bins[k2].hi, b.hi) + one;
-    }
+    bin_records(boxes, t_begin[t], t_end[t], cb.lo, s, BINS, bins);
     global Box *out = part_bins + (size_t)t * 3 * BINS;
     global uint *outc = part_cnt + (size_t)t * 3 * BINS;
     for (uint k = 0; k < 3 * BINS; ++k) { out[k] = bins[k]; outc[k] = (uint)bins[k].hi.w; }
@@ -432,19 +439,7 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
         uint nb = m / 4 > 4 ? m / 4 : 4;
         nb = nb < BINS ? nb : BINS;
         float4 s = axis_scale(cb, nb);
-        Box em = box_empty();
-        const float4 one = (float4)(0.0f, 0.0f, 0.0f, 1.0f);
-        for (uint k = 0; k < 3 * nb; ++k) bins[k] = em;
-        for (uint p = b; p < e; ++p) {
-            Box bx = boxes[p];
-            float4 c = centre(bx);
-            uint4 kk = bins_of(c, cb.lo, s, nb);
-            uint k0 = kk.x, k1 = kk.y, k2 = kk.z;
-            bx.lo.w = 0.0f; bx.hi.w = 0.0f;   /* count in hi.w (exact: m < 2^24) */
-            bins[k0].lo = vmin4(bins[k0].lo, bx.lo); bins[k0].hi = vmax4(bins[k0].hi, bx.hi) + one;
-            bins[k1].lo = vmin4(bins[k1].lo, bx.lo); bins[k1].hi = vmax4(bins[k1].hi, bx.hi) + one;
-            bins[k2].lo = vmin4(bins[k2].lo, bx.lo); bins[k2].hi = vmax4(bins[k2].hi, bx.hi) + one;
-        }
+        bin_records(boxes, b, e, cb.lo, s, nb, bins);
         for (uint k = 0; k < 3 * nb; ++k) cnt[k] = (uint)bins[k].hi.w;
         float best = INFINITY, parent_area = 0.0f;
         uint best_imb = 0xFFFFFFFFu, axis = AXIS_MEDIAN, split = 0;
