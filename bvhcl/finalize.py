@@ -66,11 +66,14 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
 
 
 def _emit_range(geom, tree, bu, ks, timer):
-    dev, n_raw = geom.dev, tree.n_raw
+    dev = geom.dev
+    # the raw nodes that can be inner: the height sort and the pair emit scan only those
+    # (LBVH: the first n - 1; icosphere(8) 18.6 -> 15.6 ms of finalize, interleaved)
+    n_scan = tree.inner_end or tree.n_raw
     # pair indices of the kept inner nodes: by decreasing height, ties by raw index
-    block, nblocks = sort_blocks(n_raw)
+    block, nblocks = sort_blocks(n_scan)
     hist = dev.empty(4 * 256 * nblocks)
-    dev.run(ks["height_histogram"], nblocks, bu.meta, n_raw, block, nblocks, hist, local=1,
+    dev.run(ks["height_histogram"], nblocks, bu.meta, n_scan, block, nblocks, hist, local=1,
             timer=timer, stage="finalize")
     total = exclusive_scan(dev, hist, 256 * nblocks, timer=timer, stage="finalize",
                            read_total=False)
@@ -80,11 +83,11 @@ def _emit_range(geom, tree, bu, ks, timer):
     n_pairs, depth = int(both[0]), int(both[1])
     if depth > MAX_HEIGHT:
         raise RuntimeError(f"tree depth {depth} exceeds {MAX_HEIGHT} (a builder bug)")
-    dev.run(ks["height_scatter"], nblocks, bu.meta, n_raw, block, nblocks, hist, local=1,
+    dev.run(ks["height_scatter"], nblocks, bu.meta, n_scan, block, nblocks, hist, local=1,
             timer=timer, stage="finalize")
     n_nodes = 1 + 2 * n_pairs
     nodes = dev.empty(32 * n_nodes)
-    dev.run(ks["emit_pairs"], n_raw, n_raw, tree.raw, bu.box, bu.meta, nodes,
+    dev.run(ks["emit_pairs"], n_scan, n_scan, tree.raw, bu.box, bu.meta, nodes,
             timer=timer, stage="finalize")
     return nodes, n_nodes, tree.prim_order, depth
 

@@ -41,6 +41,7 @@ class RawTree:
     boxes_in_order: object = None   # optional Box[n] in prim_order order: finalize streams it
     bottom_up: object = None        # BottomUp, when the builder's own walk computed it
     stages: tuple = ()       # stage names this builder reports, in order, for display
+    inner_end: int = 0       # > 0: raw nodes [0, inner_end) hold every inner node
 
 
 class BottomUp:

@@ -45,4 +45,5 @@ def build_lbvh(geom, policy, cost, timer, morton_bits=30):
     dev.run(ks["lbvh_apetrei"], n, codes, n, boxes, ends, visits, raw, bu.box, bu.meta,
             *collapse_rule(policy, cost, True, geom.area_scale), timer=timer, stage="hierarchy")
     return RawTree(raw, n_raw, order, sah_collapse=True, bottom_up=bu,
+                   inner_end=max(1, n - 1),          # Karras numbering: inner nodes first
                    stages=("bounds", "morton", "sort", "hierarchy", "finalize"))
