@@ -131,10 +131,11 @@ inline void write_child(global Node *nodes, uint idx, uint x, global const Box *
 }
 
 /* Node 0 is the root; the children of the k-th inner node in height order (its pair
- * index, meta.x) are nodes 1 + 2k and 2 + 2k. One work-item per raw node, in raw order,
- * so raw and meta stream and the child reads stay near (LBVH's children are next to
- * their parent); only the node writes scatter. 13.6 -> 8.9 ms on icosphere(8) against
- * one work-item per pair in height order. */
+ * index, meta.x) are nodes 1 + 2k and 2 + 2k. One work-item per raw node that can be
+ * inner (the first n_raw: all, or RawTree.inner_end), in raw order, so raw and meta
+ * stream and the child reads stay near (LBVH's children are next to their parent);
+ * only the node writes scatter. 13.6 -> 8.9 ms on icosphere(8) against one work-item
+ * per pair in height order. */
 kernel void emit_pairs(uint n_raw, global const uint2 *raw, global const Box *node_box,
                        global const uint2 *meta, global Node *nodes)
 {

@@ -226,10 +226,11 @@ kernel void ploc_compact(global const uint *nn, global const uint *state, uint c
     }
 }
 
-/* The last iterations, once few clusters are left (host: TAIL), run in one work-item:
- * the same nearest-neighbour rule, merges and in-order compaction, sequentially and in
- * place (the write position never passes the read position), so they cost one launch
- * instead of several launches each. An iteration without a merge pairs clusters 0, 1. */
+/* The last iterations, once few clusters are left (host: TAIL), run in one work-item
+ * (ploc_finish's first): the same nearest-neighbour rule, merges and in-order
+ * compaction, sequentially (the write position never passes the read position), so they
+ * cost one launch instead of several launches each. An iteration without a merge pairs
+ * clusters 0, 1. */
 inline ulong ploc_pair_key(global const Box *cl_box, int a, int j, float s)   /* a < j */
 {
     Box b = cl_box[a], o = cl_box[j];
@@ -247,7 +248,7 @@ inline ulong ploc_pair_key(global const Box *cl_box, int a, int j, float s)   /*
  * in creation order, so children after parents). PLOC's bottom-up merges place the
  * top badly on closed scanned surfaces (the tree 8-13% above sweep SAH, most of it in
  * the top ~11 levels: bench/bench_lbvh_ploc.py) and well on architectural scenes
- * (below sweep SAH); ploc_finish builds both and keeps the cheaper.
+ * (below sweep SAH); ploc_finish builds both side by side, ploc_choose keeps the cheaper.
  * Scratch (m entries each unless said): keys and ktmp (ulong), idx (3m: the clusters
  * sorted by centroid per axis, each node a range of all three), side, rcost (float),
  * stack (3m). Ties as everywhere: equal cost, the more balanced split. */

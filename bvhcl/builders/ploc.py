@@ -20,21 +20,27 @@ Host round trips: the live count stays on the device; the host queues `SYNC_EVER
 iterations and then reads 8 bytes to learn the new count (the launch size of the next
 batch) and whether the batch merged anything (if not, the next iteration forces a
 merge, so degenerate inputs always terminate). Once at most `TAIL` clusters are left,
-one single-work-item launch runs the remaining iterations (same rule, same tree): the
-last ~25 iterations would otherwise cost ~5 launches each for little work.
+one sequential work-item runs the remaining iterations (same rule, same tree; each
+neighbour pair's distance computed once for both ends): the last ~25 iterations would
+otherwise cost ~5 launches each for little work.
 
-The top both ways (SAH_TOP): that launch also builds the top over those clusters by a
-top-down sweep SAH (each cluster a primitive with its box and triangle count) and keeps
-whichever of the two tops costs less (bottom-up SAH with the leaf collapse; ties keep
-PLOC's), or the sweep's where PLOC's would make the tree deeper than traversal goes
-(MAX_DEPTH), but never a sweep top that is itself too deep and deeper than PLOC's.
+The top both ways (SAH_TOP): a second work-group of that launch, on the other core at
+the same time, builds the top over the same clusters by a top-down sweep SAH (each
+cluster a primitive with its box and triangle count), and a one-item launch
+(ploc_choose) keeps whichever of the two tops costs less (bottom-up SAH with the leaf
+collapse; ties keep PLOC's), or the sweep's where PLOC's would make the tree deeper than
+traversal goes (MAX_DEPTH), but never a sweep top that is itself too deep and deeper
+than PLOC's.
 Merging by area places the top levels of closed scanned surfaces badly and those of
 architectural scenes well: at radius 16 the SAH against sweep_sah falls from 1.125 to
 1.041 on fandisk, 1.105 to 1.065 on the bunny, 1.111 to 1.060 on lucy, 1.131 to 1.086
 on turbine_blade, while Sponza, Van Gogh room and Vianney house keep PLOC's top (0.863,
-0.837, 0.980); a numpy PLOC topped the same way gives the same costs (tests). It costs
-the launch ~1.3 ms on the bunny; TAIL 2048 saves ~0.7 ms for 0.8% more SAH there,
-8192 costs ~1.5 ms more for 1.1% less."""
+0.837, 0.980); a numpy PLOC topped the same way gives the same costs (tests). Side by
+side, the top adds ~0.2-0.5 ms to a build (its ~1.6 ms on the bunny were added in
+sequence before; the "ploc" stage, interleaved: bunny 8.9 -> 7.9 ms, Sponza 25.4 ->
+21.7 with the pair-once search). TAIL 8192 would bring the bunny to 1.054, armadillo
+1.047, lucy 1.049 (turbine_blade 1.084) for 0-9% more build time, 16384 the bunny to
+1.041 for 13-37% more; turbine_blade stays above 1.07 either way."""
 from __future__ import annotations
 
 import numpy as np
@@ -45,7 +51,7 @@ from . import BottomUp, RawTree, collapse_rule, register
 from .lbvh import sorted_morton
 
 SYNC_EVERY = 3
-TAIL = 4096         # at most this many clusters left: one sequential launch finishes
+TAIL = 4096         # at most this many clusters left: the sequential tail launch finishes
 SAH_TOP = True      # ... and builds their top by sweep SAH too, keeping the cheaper
 NN_CHUNK = 64       # kernels/ploc.cl: clusters per work-item of the neighbour search
 # compaction: clusters per work-item at least, and at most SCAN_BLOCK / 2 chunks, so that
