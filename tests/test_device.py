@@ -46,6 +46,22 @@ def test_basic_device_builds_and_traces():
     check_build(bvhcl.build(mesh, method="midpoint", device="basic"), mesh, n_random=500, camera=16)
 
 
+@pytest.mark.parametrize("method", ["ploc", "lbvh", "binned_sah"])
+def test_basic_device_builds_the_same_trees(method, monkeypatch):
+    """One thread (basic) and two (pthread) give the same tree bit for bit: PLOC's tail
+    runs its two tops as two work-groups at once on pthread and one after the other on
+    basic (a small TAIL, so the parallel iterations run too)."""
+    if not any("basic" in d.name.lower() for d in bvhcl.devices()):
+        pytest.skip("PoCL basic device not enabled (POCL_DEVICES)")
+    from bvhcl.builders import ploc
+    monkeypatch.setattr(ploc, "TAIL", 700)
+    mesh = scenes.random_soup(5000, seed=3)
+    a = bvhcl.build(mesh, method=method)
+    b = bvhcl.build(mesh, method=method, device="basic")
+    assert a.nodes.tobytes() == b.nodes.tobytes()
+    assert np.array_equal(a.prim_ids, b.prim_ids)
+
+
 def test_kernel_objects_cached():
     dev = bvhcl.get_device()
     a = dev.kernels("geometry.cl")
