@@ -116,12 +116,14 @@ def build_ploc(geom, policy, cost, timer, radius=16, morton_bits=30):
         scratch = (dev.empty(8 * top), dev.empty(8 * top), dev.empty(12 * top),
                    dev.empty(4 * top), dev.empty(4 * top), dev.empty(12 * top),
                    dev.empty(8 * top), dev.empty(32 * top), dev.empty(8 * top))
-        # two work-groups: the PLOC tail and the sweep top on two cores
+        best = dev.empty(8 * m)          # the tail's neighbour candidates (ulong each)
+        # two work-groups, on two cores: the PLOC tail into the other cluster buffers,
+        # and the sweep top into scratch; then ploc_choose keeps one
         dev.run(ks["ploc_finish"], 2, node[0], box[0], meta[0], state[0], node[1], box[1],
-                meta[1], nn, dev.empty(8 * m), raw, bu.box, bu.meta, SAH_TOP, *scratch, *rule, local=1,
-                timer=timer, stage="ploc")
+                meta[1], nn, best, raw, bu.box, bu.meta, SAH_TOP, *scratch, *rule,
+                local=1, timer=timer, stage="ploc")
         if SAH_TOP:
-            dev.run(ks["ploc_choose"], 1, state[0], raw, bu.box, bu.meta, *scratch[6:], MAX_DEPTH,
-                    local=1, timer=timer, stage="ploc")
+            dev.run(ks["ploc_choose"], 1, state[0], raw, bu.box, bu.meta, *scratch[6:],
+                    MAX_DEPTH, local=1, timer=timer, stage="ploc")
     return RawTree(raw, 2 * n - 1, order, sah_collapse=True, contiguous=False, bottom_up=bu,
                    stages=("bounds", "morton", "sort", "ploc", "finalize"))
