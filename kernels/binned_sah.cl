@@ -21,6 +21,7 @@
  *
  * Costs are unnormalised: split = C_t*A + C_i*(A_L*N_L + A_R*N_R), leaf = C_i*N*A. */
 #include "bvh.h"
+#include "sort_keys.h"
 
 /* vmin4/vmax4/box_union/box_area (bvh.h) use plain compares: PoCL compiles the
  * vector fmin/fmax builtins into out-of-line calls. */
@@ -323,36 +324,7 @@ kernel void expand_tasks(global const uint *n_level, global const uint *f_begin,
 
 /* ---------------------------------------------------------------- small-node phase */
 
-/* Sort of m ordered-float keys carrying each key's position in their low bits (so all
- * distinct): insertion sort up to SORT_INSERTION keys, else a stable LSD radix sort of
- * the float bits (8-bit digits; digits all keys share, most high ones as a node's
- * centroids are close, are skipped). Returns the buffer holding the result. */
-#define SORT_INSERTION 48
-inline ulong *sort_keys(ulong *key, ulong *tmp, uint m)
-{
-    if (m <= SORT_INSERTION) {      /* the 256 counters would cost more than the keys */
-        for (uint i = 1; i < m; ++i) {
-            ulong k = key[i];
-            uint j = i;
-            for (; j > 0 && key[j - 1] > k; --j) key[j] = key[j - 1];
-            key[j] = k;
-        }
-        return key;
-    }
-    uint any = 0u, all = 0xFFFFFFFFu;       /* digits every key shares need no pass */
-    for (uint i = 0; i < m; ++i) { uint h = (uint)(key[i] >> 32); any |= h; all &= h; }
-    uint count[256];
-    for (uint shift = 32; shift < 64; shift += 8) {
-        if ((((any ^ all) >> (shift - 32)) & 255u) == 0u) continue;
-        for (uint d = 0; d < 256; ++d) count[d] = 0;
-        for (uint i = 0; i < m; ++i) ++count[(uint)(key[i] >> shift) & 255u];
-        uint sum = 0;
-        for (uint d = 0; d < 256; ++d) { uint c = count[d]; count[d] = sum; sum += c; }
-        for (uint i = 0; i < m; ++i) tmp[count[(uint)(key[i] >> shift) & 255u]++] = key[i];
-        ulong *t = key; key = tmp; tmp = t;
-    }
-    return key;
-}
+SORT_KEYS(sort_keys, )       /* sort_keys.h, over private arrays */
 
 /* The exact SAH split of the m <= EXACT_MAX records at boxes[0..m): every boundary
  * between consecutive centroids along each axis with extent (s != 0), as the sweep

@@ -12,6 +12,7 @@
  * are raw nodes n - 1 .. 2n - 2 in Morton order. */
 #include "bvh.h"
 #include "bottom_up.h"
+#include "sort_keys.h"
 
 inline float8 vmin8(float8 a, float8 b) { return a < b ? a : b; }   /* see bvh.h vmin4 */
 inline float8 vmax8(float8 a, float8 b) { return a > b ? a : b; }
@@ -242,6 +243,8 @@ inline ulong ploc_pair_key(global const Box *cl_box, int a, int j, float s)   /*
     return ((ulong)as_uint(d) << 32) | (ulong)((j - a) << 2) | ((ulong)(a & 1) << 1);
 }
 
+SORT_KEYS(sort_keys_global, global)      /* sort_keys.h, over global scratch */
+
 /* The top of the tree the other way: a top-down sweep SAH over the m clusters left
  * (each one a primitive with its box and triangle count), into td_raw / td_box /
  * td_meta at the same raw slots 0 .. m - 2 the PLOC tail would use (root 0, the others
@@ -252,21 +255,6 @@ inline ulong ploc_pair_key(global const Box *cl_box, int a, int j, float s)   /*
  * Scratch (m entries each unless said): keys and ktmp (ulong), idx (3m: the clusters
  * sorted by centroid per axis, each node a range of all three), side, rcost (float),
  * stack (3m). Ties as everywhere: equal cost, the more balanced split. */
-inline global ulong *sort_keys_global(global ulong *a, global ulong *b, uint m)
-{
-    for (uint w = 1; w < m; w *= 2) {          /* bottom-up merge sort, a -> b, swap */
-        for (uint lo = 0; lo < m; lo += 2 * w) {
-            uint mid = OP_MIN(lo + w, m), hi = OP_MIN(lo + 2 * w, m);
-            uint i = lo, j = mid, k = lo;
-            while (i < mid && j < hi) b[k++] = a[i] <= a[j] ? a[i++] : a[j++];
-            while (i < mid) b[k++] = a[i++];
-            while (j < hi) b[k++] = a[j++];
-        }
-        global ulong *t = a; a = b; b = t;
-    }
-    return a;
-}
-
 inline void sah_top(uint m, global const uint *cl_node, global const Box *cl_box,
                     global const Box *node_box, global const uint2 *meta,
                     global ulong *keys, global ulong *ktmp, global uint *idx, global uint *side,
