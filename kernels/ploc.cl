@@ -14,9 +14,6 @@
 #include "bottom_up.h"
 #include "sort_keys.h"
 
-inline float8 vmin8(float8 a, float8 b) { return a < b ? a : b; }   /* see bvh.h vmin4 */
-inline float8 vmax8(float8 a, float8 b) { return a > b ? a : b; }
-
 /* Distances must round the same in the vector sweep and in the sequential tail, so
  * both make the same tree: no fused multiply-adds. */
 #pragma OPENCL FP_CONTRACT OFF
@@ -53,7 +50,7 @@ kernel void ploc_init(global const Box *prim_boxes, global const uint *order, ui
 
 /* Nearest neighbour of every live cluster, one work-item per NN_CHUNK consecutive
  * clusters: a sequential sweep over a private SoA copy of the window computes each
- * pair's distance once, 8 forward neighbours per float8, and offers it to both ends
+ * pair's distance once, NB forward neighbours per vector, and offers it to both ends
  * (1.5x faster here than one work-item per cluster). A candidate is one ulong,
  * (area bits << 32) | tie, so the best is a branch-free integer min: areas are >= 0,
  * whose float bits sort as integers. tie = 4t + 2 * (min(i, j) odd) + (j > i) for
@@ -63,25 +60,71 @@ kernel void ploc_init(global const Box *prim_boxes, global const uint *order, ui
  * force (the host saw a batch merge nothing) pairs clusters 0 and 1, so every
  * iteration after it makes progress. */
 #define NN_CHUNK 64
-#define RB (((RADIUS) + 7) / 8 * 8)               /* radius rounded up to float8 blocks */
+/* Neighbour blocks of NB lanes: 16 where the window is a multiple of 16 (radius 16, the
+ * default: one block of 16 instead of two of 8: ploc_nearest 13-16% faster on AVX-512
+ * here, interleaved in one process: bunny 5.6 -> 4.8 ms, Sponza 18.3 -> 16.0, lucy 9.4 ->
+ * 7.9 (the VM in a slow phase); the same keys, trees identical for radius 1-64), else 8. */
+#if ((RADIUS) + 7) / 8 % 2 == 0
+#define NB 16
+typedef float16 floatB;
+typedef int16 intB;
+typedef long16 longB;
+typedef ulong16 ulongB;
+#define LANES_1 ((int16)(1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16))
+#define as_uintB as_uint16
+#define convert_longB convert_long16
+#define convert_ulongB convert_ulong16
+#else
+#define NB 8
+typedef float8 floatB;
+typedef int8 intB;
+typedef long8 longB;
+typedef ulong8 ulongB;
+#define LANES_1 ((int8)(1, 2, 3, 4, 5, 6, 7, 8))
+#define as_uintB as_uint8
+#define convert_longB convert_long8
+#define convert_ulongB convert_ulong8
+#endif
+#define RB (((RADIUS) + NB - 1) / NB * NB)        /* radius rounded up to whole blocks */
 #define WIN (NN_CHUNK + 2 * RB)
 
 /* Element-wise loads and operators (bvh.h OP_MIN) instead of vload8 / vstore8 / min /
  * select: PoCL 3.0 emits those builtins as out-of-line calls (objdump of its kernel
  * cache), 30 call sites in this loop. */
-inline float8 ld8f(const float *p)
+inline floatB vminB(floatB a, floatB b) { return a < b ? a : b; }   /* see bvh.h vmin4 */
+inline floatB vmaxB(floatB a, floatB b) { return a > b ? a : b; }
+#if NB == 16
+inline floatB ldBf(const float *p)
 {
-    return (float8)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]);
+    return (floatB)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11],
+                    p[12], p[13], p[14], p[15]);
 }
-inline ulong8 ld8ul(const ulong *p)
+inline ulongB ldBul(const ulong *p)
 {
-    return (ulong8)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]);
+    return (ulongB)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11],
+                    p[12], p[13], p[14], p[15]);
 }
-inline void st8ul(ulong *p, ulong8 v)
+inline void stBul(ulong *p, ulongB v)
+{
+    p[0] = v.s0; p[1] = v.s1; p[2] = v.s2; p[3] = v.s3; p[4] = v.s4; p[5] = v.s5;
+    p[6] = v.s6; p[7] = v.s7; p[8] = v.s8; p[9] = v.s9; p[10] = v.sa; p[11] = v.sb;
+    p[12] = v.sc; p[13] = v.sd; p[14] = v.se; p[15] = v.sf;
+}
+#else
+inline floatB ldBf(const float *p)
+{
+    return (floatB)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]);
+}
+inline ulongB ldBul(const ulong *p)
+{
+    return (ulongB)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]);
+}
+inline void stBul(ulong *p, ulongB v)
 {
     p[0] = v.s0; p[1] = v.s1; p[2] = v.s2; p[3] = v.s3;
     p[4] = v.s4; p[5] = v.s5; p[6] = v.s6; p[7] = v.s7;
 }
+#endif
 
 kernel void ploc_nearest(global const Box *cl_box, global const uint *state, uint force,
                          global uint *nn, float area_scale)
@@ -92,7 +135,7 @@ kernel void ploc_nearest(global const Box *cl_box, global const uint *state, uin
     if (c0 >= m) return;
     int c1 = OP_MIN(m, c0 + NN_CHUNK);
     int w0 = OP_MAX(0, c0 - RADIUS), w1 = OP_MIN(m, c1 + RADIUS);
-    /* the window's boxes as SoA (private), so 8 neighbours are one float8 load */
+    /* the window's boxes as SoA (private), so NB neighbours are one vector load */
     float lx[WIN], ly[WIN], lz[WIN], hx[WIN], hy[WIN], hz[WIN];
     for (int k = 0; k < w1 - w0; ++k) {
         Box b = cl_box[w0 + k];
@@ -104,30 +147,35 @@ kernel void ploc_nearest(global const Box *cl_box, global const uint *state, uin
      * absorb the vector stores of neighbours beyond it) */
     ulong best[WIN];
     for (int k = 0; k < WIN; ++k) best[k] = ~0ul;
-    const int8 lane = (int8)(1, 2, 3, 4, 5, 6, 7, 8);
+    const intB lane = LANES_1;
     /* every pair (a, a + t), t = 1..RADIUS, with at least one end in [c0, c1) */
     for (int a = w0; a < c1; ++a) {
         int la = a - w0;
-        float8 ax = (float8)(lx[la]), ay = (float8)(ly[la]), az = (float8)(lz[la]);
-        float8 bx = (float8)(hx[la]), by = (float8)(hy[la]), bz = (float8)(hz[la]);
+        floatB ax = (floatB)(lx[la]), ay = (floatB)(ly[la]), az = (floatB)(lz[la]);
+        floatB bx = (floatB)(hx[la]), by = (floatB)(hy[la]), bz = (floatB)(hz[la]);
         ulong odd = (ulong)(a & 1) << 1;                /* min(a, j) = a */
-        ulong8 fwd8 = (ulong8)(~0ul);     /* a's forward candidates, reduced once */
-        for (int blk = 0; blk < RB; blk += 8) {
+        ulongB fwdB = (ulongB)(~0ul);     /* a's forward candidates, reduced once */
+        for (int blk = 0; blk < RB; blk += NB) {
             int o = la + 1 + blk;
-            float8 ex = vmax8(bx, ld8f(hx + o)) - vmin8(ax, ld8f(lx + o));
-            float8 ey = vmax8(by, ld8f(hy + o)) - vmin8(ay, ld8f(ly + o));
-            float8 ez = vmax8(bz, ld8f(hz + o)) - vmin8(az, ld8f(lz + o));
-            float8 d = ex * ey + ey * ez + ez * ex;      /* half the area: same order */
-            int8 t = lane + blk;
-            long8 ok = convert_long8((t <= RADIUS) & ((a + t) < w1));
-            ulong8 key = (convert_ulong8(as_uint8(d)) << 32) | convert_ulong8(t << 2) | odd;
-            key = ok ? key : (ulong8)(~0ul);
-            fwd8 = OP_MIN(fwd8, key);
+            floatB ex = vmaxB(bx, ldBf(hx + o)) - vminB(ax, ldBf(lx + o));
+            floatB ey = vmaxB(by, ldBf(hy + o)) - vminB(ay, ldBf(ly + o));
+            floatB ez = vmaxB(bz, ldBf(hz + o)) - vminB(az, ldBf(lz + o));
+            floatB d = ex * ey + ey * ez + ez * ex;      /* half the area: same order */
+            intB t = lane + blk;
+            longB ok = convert_longB((t <= RADIUS) & ((a + t) < w1));
+            ulongB key = (convert_ulongB(as_uintB(d)) << 32) | convert_ulongB(t << 2) | odd;
+            key = ok ? key : (ulongB)(~0ul);
+            fwdB = OP_MIN(fwdB, key);
             int slot = RB + a - c0 + 1 + blk;           /* a below j = a + t */
-            ulong8 old = ld8ul(best + slot);
-            st8ul(best + slot, OP_MIN(old, key));
+            ulongB old = ldBul(best + slot);
+            stBul(best + slot, OP_MIN(old, key));
         }
-        ulong4 f4 = OP_MIN(fwd8.lo, fwd8.hi);
+        #if NB == 16
+        ulong8 f8 = OP_MIN(fwdB.lo, fwdB.hi);
+#else
+        ulong8 f8 = fwdB;
+#endif
+        ulong4 f4 = OP_MIN(f8.lo, f8.hi);
         ulong2 f2 = OP_MIN(f4.lo, f4.hi);
         ulong fwd = OP_MIN(f2.x, f2.y) | 1ul;          /* j = a + t above a */
         if (a >= c0) best[RB + a - c0] = OP_MIN(best[RB + a - c0], fwd);
