@@ -257,8 +257,8 @@ def refit(bvh, vertices, changed=None):
     recomputed; faces not listed must keep their positions. An empty `changed` returns
     at once and leaves the BVH as it is (vertices' shape checked, its values not read);
     so does a frame whose vertices equal the current ones (one comparison pass, no
-    kernels). Bad input raises ValueError before anything is touched. Returns the BVH; per-stage device seconds of the last refit are in
-    ``bvh._refit_state.last_seconds``."""
+    kernels). Bad input raises ValueError before anything is touched. Returns the BVH;
+    per-stage device seconds of the last refit are in ``bvh._refit_state.last_seconds``."""
     mesh = bvh.mesh
     F = mesh.n_faces
     faces_changed = None if changed is None else check_changed(changed, F)

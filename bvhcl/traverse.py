@@ -35,8 +35,9 @@ def check_rays(origins, directions, tmin, tmax, finite=True):
     A zero-length direction (all components zero or subnormal: kernels/ray.h
     ray_dir_zero, on every device) is not an error: that ray misses. tmin may be negative
     (hits behind the origin); tmin >= tmax makes the ray miss. finite=False leaves the
-    NaN / Inf check of origins and directions to the caller: the trace kernels flag such rays themselves
-    (raise_bad_rays), which saves a host pass over the rays (~0.4 ms per 262k)."""
+    NaN / Inf check of origins and directions to the caller: the trace kernels flag such
+    rays themselves (raise_bad_rays), which saves a host pass over the rays (~0.4 ms per
+    262k)."""
     o = _as_array("origins", origins)
     d = _as_array("directions", directions)
     for name, a in (("origins", o), ("directions", d)):

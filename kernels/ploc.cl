@@ -93,37 +93,27 @@ typedef ulong8 ulongB;
  * cache), 30 call sites in this loop. */
 inline floatB vminB(floatB a, floatB b) { return a < b ? a : b; }   /* see bvh.h vmin4 */
 inline floatB vmaxB(floatB a, floatB b) { return a > b ? a : b; }
-#if NB == 16
-inline floatB ldBf(const float *p)
+inline float8 ld8f(const float *p)
 {
-    return (floatB)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11],
-                    p[12], p[13], p[14], p[15]);
+    return (float8)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]);
 }
-inline ulongB ldBul(const ulong *p)
+inline ulong8 ld8ul(const ulong *p)
 {
-    return (ulongB)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11],
-                    p[12], p[13], p[14], p[15]);
+    return (ulong8)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]);
 }
-inline void stBul(ulong *p, ulongB v)
-{
-    p[0] = v.s0; p[1] = v.s1; p[2] = v.s2; p[3] = v.s3; p[4] = v.s4; p[5] = v.s5;
-    p[6] = v.s6; p[7] = v.s7; p[8] = v.s8; p[9] = v.s9; p[10] = v.sa; p[11] = v.sb;
-    p[12] = v.sc; p[13] = v.sd; p[14] = v.se; p[15] = v.sf;
-}
-#else
-inline floatB ldBf(const float *p)
-{
-    return (floatB)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]);
-}
-inline ulongB ldBul(const ulong *p)
-{
-    return (ulongB)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]);
-}
-inline void stBul(ulong *p, ulongB v)
+inline void st8ul(ulong *p, ulong8 v)
 {
     p[0] = v.s0; p[1] = v.s1; p[2] = v.s2; p[3] = v.s3;
     p[4] = v.s4; p[5] = v.s5; p[6] = v.s6; p[7] = v.s7;
 }
+#if NB == 16
+inline floatB ldBf(const float *p) { return (floatB)(ld8f(p), ld8f(p + 8)); }
+inline ulongB ldBul(const ulong *p) { return (ulongB)(ld8ul(p), ld8ul(p + 8)); }
+inline void stBul(ulong *p, ulongB v) { st8ul(p, v.lo); st8ul(p + 8, v.hi); }
+#else
+#define ldBf ld8f
+#define ldBul ld8ul
+#define stBul st8ul
 #endif
 
 kernel void ploc_nearest(global const Box *cl_box, global const uint *state, uint force,
