@@ -32,6 +32,17 @@ inline float4 vmax4(float4 a, float4 b) { return a > b ? a : b; }
 #define ALWAYS_INLINE inline
 #endif
 
+/* 8 consecutive private values as a vector, element by element: PoCL 3.0 emits vload8
+ * as an out-of-line call. */
+inline float8 ld8f(const float *p)
+{
+    return (float8)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]);
+}
+inline uint8 ld8u(const uint *p)
+{
+    return (uint8)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]);
+}
+
 /* Count of leading zero bits (OpenCL's clz, 32 or 64 for 0): PoCL 3.0 emits the clz
  * builtin as an out-of-line call, ~4 a step of the LBVH walk; clang's builtin is one
  * lzcnt (undefined for 0, hence the test). Only for x86-64 (PoCL's CPU devices):

@@ -88,15 +88,11 @@ typedef ulong8 ulongB;
 #define RB (((RADIUS) + NB - 1) / NB * NB)        /* radius rounded up to whole blocks */
 #define WIN (NN_CHUNK + 2 * RB)
 
-/* Element-wise loads and operators (bvh.h OP_MIN) instead of vload8 / vstore8 / min /
- * select: PoCL 3.0 emits those builtins as out-of-line calls (objdump of its kernel
- * cache), 30 call sites in this loop. */
+/* Element-wise loads (bvh.h ld8f) and operators (bvh.h OP_MIN) instead of vload8 /
+ * vstore8 / min / select: PoCL 3.0 emits those builtins as out-of-line calls (objdump
+ * of its kernel cache), 30 call sites in this loop. */
 inline floatB vminB(floatB a, floatB b) { return a < b ? a : b; }   /* see bvh.h vmin4 */
 inline floatB vmaxB(floatB a, floatB b) { return a > b ? a : b; }
-inline float8 ld8f(const float *p)
-{
-    return (float8)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]);
-}
 inline ulong8 ld8ul(const ulong *p)
 {
     return (ulong8)(p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]);

@@ -15,6 +15,7 @@ from bvhcl.device import Timer
 from helpers import check_build, check_contract, handoff_paths
 
 METHODS = ["lbvh", "ploc"]
+PLAIN = {"treelet_rounds": 0}   # PLOC's clustering and top alone, no treelet pass
 
 
 def _spread(q, step, bits):
@@ -284,7 +285,7 @@ def test_ploc_matches_numpy_reference(device, radius, monkeypatch):
     boxes = device.read(geom.boxes, geometry.BOX_DTYPE, geom.n)
     want = _reference_ploc_sah(boxes["lo"][order, :3].astype(np.float64),
                                boxes["hi"][order, :3].astype(np.float64), radius)
-    got = bvhcl.build(mesh, method="ploc", radius=radius, leaf_size=1, max_leaf_size=1)
+    got = bvhcl.build(mesh, method="ploc", **PLAIN, radius=radius, leaf_size=1, max_leaf_size=1)
     assert got.stats()["sah"] == pytest.approx(want, rel=1e-6)
 
 
@@ -307,12 +308,12 @@ def test_ploc_sah_top_matches_numpy_reference(device, scene, monkeypatch):
     root = _area(lo.min(0), hi.max(0))
     plain = (below + _reference_ploc(L, H, 8)[0] - _area(L, H).sum()) / root
     swept = (below + _reference_sweep_areas(L, H, C)) / root
-    got = bvhcl.build(mesh, method="ploc", radius=8, leaf_size=1, max_leaf_size=1)
+    got = bvhcl.build(mesh, method="ploc", **PLAIN, radius=8, leaf_size=1, max_leaf_size=1)
     check_contract(got, mesh)
     assert got.stats()["sah"] == pytest.approx(min(plain, swept), rel=1e-4)
     assert swept < plain        # both scenes: the sweep's top is the cheaper one
     monkeypatch.setattr(ploc, "SAH_TOP", False)
-    assert bvhcl.build(mesh, method="ploc", radius=8, leaf_size=1,
+    assert bvhcl.build(mesh, method="ploc", **PLAIN, radius=8, leaf_size=1,
                        max_leaf_size=1).stats()["sah"] == pytest.approx(plain, rel=1e-6)
 
 
@@ -325,26 +326,26 @@ def test_ploc_sah_top_not_kept_where_too_deep(monkeypatch):
     mesh = scenes.random_soup(1000, seed=1, size=0.01)
     monkeypatch.setattr(ploc, "TAIL", 64)
     monkeypatch.setattr(ploc, "SAH_TOP", False)
-    plain = bvhcl.build(mesh, method="ploc", radius=8)
+    plain = bvhcl.build(mesh, method="ploc", **PLAIN, radius=8)
     monkeypatch.setattr(ploc, "SAH_TOP", True)
-    topped = bvhcl.build(mesh, method="ploc", radius=8)
+    topped = bvhcl.build(mesh, method="ploc", **PLAIN, radius=8)
     assert topped.stats()["sah"] < plain.stats()["sah"] and topped.depth == plain.depth + 1
     for limit, want in ((topped.depth, topped), (plain.depth, plain), (1, plain)):
         monkeypatch.setattr(ploc, "MAX_DEPTH", limit)
-        got = bvhcl.build(mesh, method="ploc", radius=8)
+        got = bvhcl.build(mesh, method="ploc", **PLAIN, radius=8)
         assert got.nodes.tobytes() == want.nodes.tobytes(), limit
     # icosphere(4): the sweep's top is cheaper and no deeper than PLOC's, so it stays
     # even where both are beyond the limit
     mesh = scenes.icosphere(4)
     monkeypatch.setattr(ploc, "TAIL", 4096)
     monkeypatch.setattr(ploc, "MAX_DEPTH", 255)
-    topped = bvhcl.build(mesh, method="ploc")
+    topped = bvhcl.build(mesh, method="ploc", **PLAIN)
     monkeypatch.setattr(ploc, "SAH_TOP", False)
-    plain = bvhcl.build(mesh, method="ploc")
+    plain = bvhcl.build(mesh, method="ploc", **PLAIN)
     monkeypatch.setattr(ploc, "SAH_TOP", True)
     assert topped.stats()["sah"] < plain.stats()["sah"] and topped.depth <= plain.depth
     monkeypatch.setattr(ploc, "MAX_DEPTH", 1)
-    assert bvhcl.build(mesh, method="ploc").nodes.tobytes() == topped.nodes.tobytes()
+    assert bvhcl.build(mesh, method="ploc", **PLAIN).nodes.tobytes() == topped.nodes.tobytes()
 
 
 def test_ploc_sah_top_never_costs_more(monkeypatch):
@@ -356,9 +357,9 @@ def test_ploc_sah_top_never_costs_more(monkeypatch):
     for mesh, keeps_ploc in ((scenes.icosphere(4), False), (scenes.random_soup(6000, seed=2), False),
                              (scenes.default_scene(), True), (scenes.identical(5000), True),
                              (scenes.grid(8, 8), True)):
-        with_top = bvhcl.build(mesh, method="ploc")
+        with_top = bvhcl.build(mesh, method="ploc", **PLAIN)
         monkeypatch.setattr(ploc, "SAH_TOP", False)
-        plain = bvhcl.build(mesh, method="ploc")
+        plain = bvhcl.build(mesh, method="ploc", **PLAIN)
         monkeypatch.setattr(ploc, "SAH_TOP", True)
         assert with_top.stats()["sah"] <= plain.stats()["sah"]
         assert (with_top.nodes.tobytes() == plain.nodes.tobytes()) == keeps_ploc, mesh.n_faces
@@ -478,17 +479,21 @@ def test_ploc_largest_leaves(chain, monkeypatch):
 def test_ploc_too_deep_to_trace_falls_back(monkeypatch):
     # nested triangles sharing a corner: PLOC merges one per level (depth ~590), deeper
     # than traversal goes; build() warns and builds with binned SAH instead. (With its
-    # sweep SAH top, which covers all 600 here, PLOC itself makes a depth-13 tree.)
+    # sweep SAH top, which covers all 600 here, PLOC itself makes a depth-13 tree; the
+    # treelet pass, which trades depth for SAH here, one of 27.)
     from bvhcl.builders import ploc
     n = 600
     mesh = _nested_triangles(n, 1.02)
-    with_top = bvhcl.build(mesh, method="ploc")
+    with_top = bvhcl.build(mesh, method="ploc", **PLAIN)
+    treelets = bvhcl.build(mesh, method="ploc")
+    assert treelets.method == "ploc" and with_top.depth < treelets.depth <= 40
+    assert treelets.stats()["sah"] < with_top.stats()["sah"]
     monkeypatch.setattr(ploc, "SAH_TOP", False)
     with pytest.warns(RuntimeWarning, match="depth .* exceeds the traversal's limit 255"):
-        fallback = bvhcl.build(mesh, method="ploc")
+        fallback = bvhcl.build(mesh, method="ploc", **PLAIN)
     assert fallback.method == "binned_sah" and fallback.depth <= 255
     assert with_top.method == "ploc" and with_top.depth <= 20
-    for bvh in (with_top, fallback):
+    for bvh in (with_top, treelets, fallback):
         bvh.validate()
         h = bvh.intersect([[0.2, 0.2, 10.0]], [[0, 0, -1.0]])
         assert h.prim[0] == n - 1 and h.t[0] == pytest.approx(10.0 - 0.599, rel=1e-6)

@@ -47,6 +47,7 @@ import numpy as np
 
 from ..prims import SCAN_BLOCK, exclusive_scan
 from ..traverse import MAX_DEPTH
+from ..treelet import check_rounds, restructure
 from . import BottomUp, RawTree, collapse_rule, register
 from .lbvh import sorted_morton
 
@@ -69,9 +70,10 @@ def check_radius(radius):
 
 
 @register("ploc", "parallel locally-ordered clustering over Morton order (SAH-like quality)",
-          radius=16, morton_bits=30)
-def build_ploc(geom, policy, cost, timer, radius=16, morton_bits=30):
+          radius=16, morton_bits=30, treelet_rounds=1)
+def build_ploc(geom, policy, cost, timer, radius=16, morton_bits=30, treelet_rounds=1):
     radius = check_radius(radius)
+    treelet_rounds = check_rounds(treelet_rounds)
     dev, n = geom.dev, geom.n
     _, order = sorted_morton(geom, morton_bits, timer)
     ks = dev.kernels("ploc.cl", RADIUS=radius)
@@ -125,5 +127,7 @@ def build_ploc(geom, policy, cost, timer, radius=16, morton_bits=30):
         if SAH_TOP:
             dev.run(ks["ploc_choose"], 1, state[0], raw, bu.box, bu.meta, *scratch[6:],
                     MAX_DEPTH, local=1, timer=timer, stage="ploc")
+    # raw leaves are [n - 1, 2n - 1) (ploc_init)
+    restructure(dev, raw, 2 * n - 1, n - 1, 2 * n - 1, bu, rule, treelet_rounds, timer)
     return RawTree(raw, 2 * n - 1, order, sah_collapse=True, contiguous=False, bottom_up=bu,
-                   stages=("bounds", "morton", "sort", "ploc", "finalize"))
+                   stages=("bounds", "morton", "sort", "ploc", "treelet", "finalize"))

@@ -1,0 +1,76 @@
+"""Treelet restructuring of a raw binary tree (Karras & Aila 2013), on the device
+(kernels/treelet.cl): in one bottom-up walk, every node of more than leaf_size
+primitives rebuilds the TREELET_LEAVES-subtree treelet under it in its SAH-optimal
+arrangement (the leaf collapse included), kept only where it lowers the node's cost.
+A round never raises the tree's SAH and does not depend on the order the device runs
+the walks in. Used by PLOC (option treelet_rounds), which keeps the raw tree and its
+bottom-up results (builders.BottomUp) current as it merges, so the pass rewrites both
+in place and finalize goes on without a bottom-up pass of its own.
+
+TREELET_LEAVES = 7
+the pass (one round, SAH against sweep_sah): 5 leaves bunny 1.065 -> 1.046,
+turbine_blade 1.086 -> 1.057; 6 leaves turbine_blade 1.050; 7 leaves 1.040 and 1.046,
+for ~2.4x the work of 6 (the subset split search is ~3^N)."""
+from __future__ import annotations
+
+import numpy as np
+import pyopencl as cl
+
+TREELET_LEAVES = 7
+ROUNDS_MAX = 3
+
+
+def check_rounds(rounds) -> int:
+    if isinstance(rounds, bool) or not isinstance(rounds, int) or not 0 <= rounds <= ROUNDS_MAX:
+        raise ValueError(f"treelet_rounds: expected an integer in [0, {ROUNDS_MAX}], "
+                         f"got {rounds!r}")
+    return rounds
+
+
+def split_table(leaves: int = TREELET_LEAVES):
+    """kernels/treelet.cl's split enumeration: for each subset s of `leaves` subtrees
+    (a bit mask), its two-way splits (low | q, rest ^ q), low = s's lowest bit, q every
+    proper subset of rest = s - low, padded to fours with (0, 0); pairs[first[s]:
+    first[s + 1]] (uint8 pairs, uint16 offsets). 966 splits for 7 subtrees."""
+    pairs, first = [], [0]
+    for s in range(1 << leaves):
+        if s & (s - 1):
+            low = s & -s
+            rest = s ^ low
+            q = 0
+            while True:
+                pairs.append((low | q, rest ^ q))
+                q = (q - rest) & rest
+                if q == rest:
+                    break
+            while len(pairs) % 4:
+                pairs.append((0, 0))
+        first.append(len(pairs))
+    return np.array(pairs, np.uint8).reshape(-1), np.array(first, np.uint16)
+
+
+_TABLES = {}       # device -> (pairs, first) buffers
+
+
+def restructure(dev, raw, n_raw: int, leaf_begin: int, leaf_end: int, bottom_up, rule,
+                rounds: int, timer, stage: str = "treelet"):
+    """`rounds` passes over the raw tree (uint2[n_raw], its leaves at raw indices
+    [leaf_begin, leaf_end)) and its BottomUp results, in place. rule: builders.
+    collapse_rule's tuple."""
+    if rounds == 0 or n_raw < 3:
+        return
+    ks = dev.kernels("treelet.cl", TREELET_LEAVES=TREELET_LEAVES)
+    raw_parents = dev.kernels("finalize.cl")["raw_parents"]
+    if dev not in _TABLES:
+        _TABLES[dev] = tuple(dev.to_device(a) for a in split_table())
+    pairs, first = _TABLES[dev]
+    parent = dev.empty(4 * n_raw)
+    visits = dev.empty(4 * n_raw)
+    for _ in range(rounds):
+        # parents again each round: the last one rearranged them
+        dev.run(raw_parents, n_raw, raw, n_raw, parent, timer=timer, stage=stage)
+        cl.enqueue_fill_buffer(dev.queue, visits, np.uint32(0), 0, 4 * n_raw)
+        dev.run(ks["treelet_walk"], leaf_end - leaf_begin, raw, leaf_begin, leaf_end, parent,
+                visits, bottom_up.box, bottom_up.meta, *rule, pairs, first, timer=timer,
+                stage=stage)
+
