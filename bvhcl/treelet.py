@@ -3,9 +3,10 @@
 primitives rebuilds the TREELET_LEAVES-subtree treelet under it in its SAH-optimal
 arrangement (the leaf collapse included), kept only where it lowers the node's cost.
 A round never raises the tree's SAH and does not depend on the order the device runs
-the walks in. Used by PLOC (option treelet_rounds), which keeps the raw tree and its
-bottom-up results (builders.BottomUp) current as it merges, so the pass rewrites both
-in place and finalize goes on without a bottom-up pass of its own.
+the walks in. Option treelet_rounds of PLOC (default 1) and LBVH (default 0): both keep
+the raw tree's bottom-up results (builders.BottomUp) current as they build, so the pass
+rewrites the raw tree and those in place and finalize goes on without a bottom-up pass
+of its own.
 
 TREELET_LEAVES = 7
 the pass (one round, SAH against sweep_sah): 5 leaves bunny 1.065 -> 1.046,

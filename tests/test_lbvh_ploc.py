@@ -431,12 +431,15 @@ def test_apetrei_walk_equals_karras_and_finalize(bits, case, monkeypatch):
             assert (got == want).all(), (std, name, int(np.flatnonzero(got != want)[0]))
 
 
-@pytest.mark.parametrize("method", ["lbvh", "ploc"])
+@pytest.mark.parametrize("method", ["lbvh", "ploc", "lbvh+treelets"])
 @pytest.mark.parametrize("scene", ["soup", "identical", "icosphere"])
 def test_builder_bottom_up_equals_finalize(method, scene, monkeypatch):
     """LBVH and PLOC make finalize's bottom-up results themselves (the LBVH walk, PLOC's
-    merges); they must equal, bit for bit, what raw_bottom_up computes over the same raw
-    tree, on both hand-off paths and with the cost model and leaf sizes changed."""
+    merges, then the treelet pass: PLOC's default, LBVH's option); they must equal, bit
+    for bit, what raw_bottom_up computes over the same raw tree, on both hand-off paths
+    and with the cost model and leaf sizes changed."""
+    method, _, treelets = method.partition("+")
+    opts = {"treelet_rounds": 1} if treelets else {}
     from bvhcl.builders import BUILDERS, LeafPolicy, collapse_rule
     from bvhcl.cost import CostModel
     mesh = {"soup": lambda: scenes.random_soup(3000, seed=2),
@@ -446,7 +449,7 @@ def test_builder_bottom_up_equals_finalize(method, scene, monkeypatch):
     dev = bvhcl.get_device()
     for std in handoff_paths(dev, monkeypatch):
         geom = geometry.upload(dev, mesh, Timer())
-        tree = BUILDERS[method].build(geom, policy, cost, Timer())
+        tree = BUILDERS[method].build(geom, policy, cost, Timer(), **opts)
         n_raw, fin = tree.n_raw, dev.kernels("finalize.cl")
         parent = dev.empty(4 * n_raw)
         box, meta = dev.handoff_buffer(32 * n_raw), dev.handoff_buffer(8 * n_raw)

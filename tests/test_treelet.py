@@ -1,6 +1,6 @@
 """Treelet restructuring (bvhcl/treelet.py, kernels/treelet.cl), PLOC's default last
-pass: the split table, a numpy model of the pass (the same treelets, the same optimal
-arrangement, the same acceptance rule) on PLOC's raw trees, the pass never raising the
+pass and LBVH's option: the split table, a numpy model of the pass (the same treelets,
+the same optimal arrangement, the same acceptance rule) on both builders' raw trees, the pass never raising the
 SAH, round after round, on the stress scenes, and its option's errors. Bit-identical
 results on both PoCL devices: test_device.py; its bottom-up results against
 finalize's, on both hand-off paths: test_lbvh_ploc.py."""
@@ -149,27 +149,29 @@ class _Model:
         return True
 
 
-@pytest.mark.parametrize("scene,policy,costs", [
-    ("soup", (4, 8), (1.0, 1.0)), ("icosphere", (4, 8), (1.0, 1.0)),
-    ("soup", (1, 1), (1.0, 1.0)), ("soup", (2, 6), (1.5, 0.8)),
+@pytest.mark.parametrize("method,scene,policy,costs", [
+    ("ploc", "soup", (4, 8), (1.0, 1.0)), ("ploc", "icosphere", (4, 8), (1.0, 1.0)),
+    ("ploc", "soup", (1, 1), (1.0, 1.0)), ("ploc", "soup", (2, 6), (1.5, 0.8)),
+    ("lbvh", "soup", (4, 8), (1.0, 1.0)), ("lbvh", "icosphere", (2, 6), (1.5, 0.8)),
 ])
-def test_pass_matches_numpy_model(device, scene, policy, costs):
-    """One round over PLOC's raw tree gives the tree's SAH the float64 model computes
-    from the same raw tree (near-ties may resolve differently in float32: 1e-4)."""
+def test_pass_matches_numpy_model(device, method, scene, policy, costs):
+    """One round over the builder's raw tree gives the tree's SAH the float64 model
+    computes from the same raw tree (near-ties may resolve differently in float32:
+    1e-4)."""
     mesh = scenes.random_soup(2000, seed=7) if scene == "soup" else scenes.icosphere(3)
     pol, cost = LeafPolicy(*policy), CostModel(*costs)
     geom = geometry.upload(device, mesh, Timer())
-    tree = BUILDERS["ploc"].build(geom, pol, cost, Timer(), treelet_rounds=0)
+    tree = BUILDERS[method].build(geom, pol, cost, Timer(), treelet_rounds=0)
     n_raw = tree.n_raw
     raw = device.read(tree.raw, np.uint32, 2 * n_raw).reshape(-1, 2)
     box = device.read(tree.bottom_up.box, np.float32, 8 * n_raw).reshape(-1, 2, 4)
     model = _Model(raw, box[:, 0, :3].astype(np.float64), box[:, 1, :3].astype(np.float64),
                    costs[0], costs[1], *policy)
     want = model.run()
-    plain = bvhcl.build(mesh, method="ploc", leaf_size=policy[0], max_leaf_size=policy[1],
-                        traversal_cost=costs[0], intersection_cost=costs[1], treelet_rounds=0)
-    got = bvhcl.build(mesh, method="ploc", leaf_size=policy[0], max_leaf_size=policy[1],
-                      traversal_cost=costs[0], intersection_cost=costs[1])
+    opts = dict(leaf_size=policy[0], max_leaf_size=policy[1], traversal_cost=costs[0],
+                intersection_cost=costs[1])
+    plain = bvhcl.build(mesh, method=method, treelet_rounds=0, **opts)
+    got = bvhcl.build(mesh, method=method, treelet_rounds=1, **opts)
     assert got.stats()["sah"] == pytest.approx(want, rel=1e-4)
     assert got.stats()["sah"] < plain.stats()["sah"] * 0.995     # it does something here
     check_build(got, mesh, n_random=500, camera=8)
@@ -182,9 +184,10 @@ def _nested_triangles(n, ratio):
     return bvhcl.Mesh.from_triangles(tri)
 
 
+@pytest.mark.parametrize("method", ["ploc", "lbvh"])
 @pytest.mark.parametrize("scene", ["identical", "flat", "offset", "nested", "default", "tiny",
                                    "slivers"])
-def test_rounds_never_raise_sah(scene):
+def test_rounds_never_raise_sah(method, scene):
     """Stress scenes: each round keeps or lowers the SAH, and every tree traces as
     Embree does."""
     mesh = {"identical": lambda: scenes.identical(3000),
@@ -198,7 +201,7 @@ def test_rounds_never_raise_sah(scene):
     for rounds in range(treelet.ROUNDS_MAX + 1):
         with warnings.catch_warnings():
             warnings.simplefilter("error")        # no depth fallback
-            bvh = bvhcl.build(mesh, method="ploc", treelet_rounds=rounds)
+            bvh = bvhcl.build(mesh, method=method, treelet_rounds=rounds)
         sah = bvh.stats()["sah"]
         assert sah <= last * (1 + 1e-6), rounds
         last = sah
@@ -217,8 +220,9 @@ def _slivers(n):
     return bvhcl.Mesh.from_triangles(tri)
 
 
+@pytest.mark.parametrize("method", ["ploc", "lbvh"])
 @pytest.mark.parametrize("bad", [-1, treelet.ROUNDS_MAX + 1, 1.5, True, "1"])
-def test_bad_rounds(bad):
+def test_bad_rounds(method, bad):
     with pytest.raises(ValueError, match="treelet_rounds"):
-        bvhcl.build(scenes.icosphere(1), method="ploc", treelet_rounds=bad)
+        bvhcl.build(scenes.icosphere(1), method=method, treelet_rounds=bad)
 

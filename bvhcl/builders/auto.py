@@ -7,16 +7,15 @@ there up LBVH is the fastest build; binned SAH is within ~1% of sweep SAH's cost
 fraction of its time; sweep SAH (the exact reference) costs ~1.5-4x binned SAH's time,
 acceptable up to ~300k triangles.
 
-"high" builds two trees and keeps the one of lower SAH: PLOC builds faster than sweep SAH
-and beats its SAH on architectural and CAD scenes (van_gogh_room 0.837, the bundled scene
-0.889, cad_adis16480 0.978 of sweep SAH's cost) and on the 80-triangle icosphere, but
-loses by 1-9% on the larger scanned meshes and spheres even with its sweep SAH top
-(builders/ploc.py); the scene size cannot tell them apart, and either builder alone
-would be dominated on some of them. PLOC is never picked alone: up to 4096 triangles
-its sweep SAH top covers the whole tree (the two then give about the same tree, so
-"high" builds it twice there: a few ms), and from 5120 up binned SAH has the lower SAH on
-the icosphere curve and builds about as fast (ahead or behind by run-to-run noise at
-1.3M), and "high" already tries PLOC."""
+"high" builds two trees and keeps the one of lower SAH: PLOC (with its treelet pass)
+builds faster than sweep SAH and beats its SAH on architectural, CAD and small scenes
+(van_gogh_room 0.807, Sponza 0.833, cad_adis16480 0.924 of sweep SAH's cost; icospheres
+up to 1,280 triangles), but loses by 1-5% on the larger scanned meshes (bunny 1.040,
+turbine_blade 1.046) and on spheres from 5,120 triangles up (builders/ploc.py); the
+scene size cannot tell them apart, and either builder alone would be dominated on some
+of them. PLOC is never picked alone: above HIGH_MAX binned SAH has the lower SAH on the
+icosphere curve (47.40 against 49.08 at 327k) and builds faster, and "high" already
+tries PLOC."""
 from __future__ import annotations
 
 QUALITIES = ("fast", "balanced", "high")

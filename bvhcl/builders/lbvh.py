@@ -12,13 +12,18 @@ Options: morton_bits (30): 30 (10 bits per axis, uint keys, 4 sort passes) or 63
 per axis, ulong keys, 8 passes). Measured (bench/bench_lbvh_ploc.py): the same SAH on
 icosphere(8) and within 0.2% on the large shared meshes, for a sort 2-3x faster; 63
 bits pays off only where detail is tiny against the scene (a dense cluster far from
-the rest shares one 10-bit cell). Flat axes give their bits to the others."""
+the rest shares one 10-bit cell). Flat axes give their bits to the others.
+treelet_rounds (0): rounds of treelet restructuring after the walk (bvhcl.treelet, as
+PLOC's default 1); 0 keeps LBVH the fastest build. One round, against sweep_sah's SAH
+(bench/bench_lbvh_ploc.py): bunny 1.184 -> 1.057, turbine_blade 1.306 -> 1.086, Sponza
+1.303 -> 0.924, for ~4x LBVH's build time (bunny 8.9 -> 35 ms; binned SAH: 24 ms, 1.006)."""
 from __future__ import annotations
 
 import numpy as np
 
 from ..geometry import MORTON_BITS, gather_boxes, morton_codes
 from ..prims import radix_sort
+from ..treelet import check_rounds, restructure
 from . import BottomUp, RawTree, collapse_rule, register
 
 
@@ -33,8 +38,9 @@ def sorted_morton(geom, bits: int, timer):
 
 
 @register("lbvh", "Morton codes + radix sort + bottom-up radix tree (fastest build)",
-          morton_bits=30)
-def build_lbvh(geom, policy, cost, timer, morton_bits=30):
+          morton_bits=30, treelet_rounds=0)
+def build_lbvh(geom, policy, cost, timer, morton_bits=30, treelet_rounds=0):
+    treelet_rounds = check_rounds(treelet_rounds)
     dev, n = geom.dev, geom.n
     codes, order = sorted_morton(geom, morton_bits, timer)
     ks = dev.kernels("lbvh.cl", MORTON_BITS=morton_bits)
@@ -42,8 +48,15 @@ def build_lbvh(geom, policy, cost, timer, morton_bits=30):
     boxes = gather_boxes(dev, geom, order, timer, stage="hierarchy")
     raw, bu = dev.empty(8 * n_raw), BottomUp(dev, n_raw)
     ends, visits = dev.handoff_buffer(8 * n), dev.zeros(4 * n)
+    rule = collapse_rule(policy, cost, True, geom.area_scale)
     dev.run(ks["lbvh_apetrei"], n, codes, n, boxes, ends, visits, raw, bu.box, bu.meta,
-            *collapse_rule(policy, cost, True, geom.area_scale), timer=timer, stage="hierarchy")
+            *rule, timer=timer, stage="hierarchy")
+    if treelet_rounds:
+        # raw leaves are [n - 1, 2n - 1); the rearranged subtrees no longer cover ranges
+        # of the Morton order, so finalize lays them out breadth first (as PLOC's)
+        restructure(dev, raw, n_raw, n - 1, n_raw, bu, rule, treelet_rounds, timer)
+        return RawTree(raw, n_raw, order, sah_collapse=True, bottom_up=bu, contiguous=False,
+                       stages=("bounds", "morton", "sort", "hierarchy", "treelet", "finalize"))
     return RawTree(raw, n_raw, order, sah_collapse=True, bottom_up=bu,
                    inner_end=max(1, n - 1),          # Karras numbering: inner nodes first
                    stages=("bounds", "morton", "sort", "hierarchy", "finalize"))
