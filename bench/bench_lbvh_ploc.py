@@ -4,7 +4,8 @@
    (bounds upload, morton, sort, hierarchy = one bottom-up walk building the hierarchy
    with its bounds and SAH collapse, finalize = layout + reorder), for morton_bits 30
    and 63.
-2. For every mesh in ../shared/meshes (or BVHCL_MESHES): SAH of LBVH and PLOC relative
+2. For every mesh in ../shared/meshes (or BVHCL_MESHES): SAH of LBVH (also with one
+   treelet round, treelet_rounds=1) and PLOC relative
    to the best SAH builder registered (sweep_sah, else binned_sah, else midpoint), PLOC's
    also without its treelet pass (treelet_rounds=0) and without that and its sweep SAH
    top (merges only, builders/ploc.py SAH_TOP), build times as ratios to Embree's build
@@ -127,38 +128,45 @@ def section_meshes(mesh_list, runs, emb_runs, lines):
     ref = ref_method()
     have_binned = "binned_sah" in bvhcl.methods()
     lines += [f"## Quality and build time per mesh (SAH relative to `{ref}`)", "",
-              f"| mesh | triangles | SAH {ref} | LBVH SAH ratio | PLOC SAH ratio | "
+              f"| mesh | triangles | SAH {ref} | LBVH SAH ratio | LBVH + treelets | PLOC SAH ratio | "
               "PLOC, no treelets | PLOC, merges only | "
               + ("binned SAH ratio | " if have_binned else "") +
-              "Embree build ms | LBVH ms (/Embree) | PLOC ms (/Embree) | "
+              "Embree build ms | LBVH ms (/Embree) | LBVH + treelets ms (/Embree) | "
+              "PLOC ms (/Embree) | "
               "PLOC no treelets ms (/Embree) | "
               "PLOC Mrays/s (nodes/ray) | " + ("binned Mrays/s (nodes/ray) |" if have_binned else ""),
-              "|---|---:|---:|---:|---:|---:|---:|" + ("---:|" if have_binned else "") +
-              "---:|---:|---:|---:|---:|" + ("---:|" if have_binned else "")]
-    ratios = {"lbvh": [], "ploc": [], "ploc_no_treelets": [], "ploc_merges": [], "binned": [],
-              "lbvh_t": [], "ploc_t": [], "ploc_no_treelets_t": []}
+              "|---|---:|---:|---:|---:|---:|---:|---:|" + ("---:|" if have_binned else "") +
+              "---:|---:|---:|---:|---:|---:|" + ("---:|" if have_binned else "")]
+    ratios = {"lbvh": [], "lbvh_treelets": [], "ploc": [], "ploc_no_treelets": [],
+              "ploc_merges": [], "binned": [], "lbvh_t": [], "lbvh_treelets_t": [],
+              "ploc_t": [], "ploc_no_treelets_t": []}
     for name, mesh in mesh_list:
         emb = embree_build(mesh, emb_runs)
         ref_sah = bvhcl.build(mesh, method=ref).stats()["sah"]
         lw, _, _, lb = time_build(mesh, "lbvh", runs)
+        ltw, _, _, ltb = time_build(mesh, "lbvh", runs, treelet_rounds=1)
         pw, _, _, pb = time_build(mesh, "ploc", runs)
         p0w, _, _, p0b = time_build(mesh, "ploc", runs, treelet_rounds=0)
         lr, pr = lb.stats()["sah"] / ref_sah, pb.stats()["sah"] / ref_sah
         p0r = p0b.stats()["sah"] / ref_sah
+        ltr = ltb.stats()["sah"] / ref_sah
         ratios["lbvh"].append(lr)
+        ratios["lbvh_treelets"].append(ltr)
+        ratios["lbvh_treelets_t"].append(ltw / emb)
         ratios["ploc"].append(pr)
         ratios["ploc_no_treelets"].append(p0r)
         ratios["lbvh_t"].append(lw / emb)
         ratios["ploc_t"].append(pw / emb)
         ratios["ploc_no_treelets_t"].append(p0w / emb)
         ratios["ploc_merges"].append(ploc_merges_only_sah(mesh) / ref_sah)
-        cells = [name, f"{mesh.n_faces:,}", f"{ref_sah:.2f}", f"{lr:.3f}", f"{pr:.3f}",
+        cells = [name, f"{mesh.n_faces:,}", f"{ref_sah:.2f}", f"{lr:.3f}", f"{ltr:.3f}", f"{pr:.3f}",
                  f"{p0r:.3f}", f"{ratios['ploc_merges'][-1]:.3f}"]
         if have_binned:
             bb = bvhcl.build(mesh, method="binned_sah")
             ratios["binned"].append(bb.stats()["sah"] / ref_sah)
             cells.append(f"{ratios['binned'][-1]:.3f}")
         cells += [f"{emb * 1e3:.1f}", f"{lw * 1e3:.1f} ({lw / emb:.2f})",
+                  f"{ltw * 1e3:.1f} ({ltw / emb:.2f})",
                   f"{pw * 1e3:.1f} ({pw / emb:.2f})", f"{p0w * 1e3:.1f} ({p0w / emb:.2f})"]
         cells += [f"{mr:.2f} ({st:.1f})" for mr, st in
                   camera_mrays([pb, bb] if have_binned else [pb], mesh)]

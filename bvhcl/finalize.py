@@ -2,7 +2,8 @@
 
 Bottom-up in one launch: parent links, exact bounds from primitive boxes, counts,
 heights and SAH cost, and (when the builder asks) the SAH leaf collapse; skipped when the
-builder made these itself (RawTree.bottom_up: LBVH's walk, PLOC's merges). Then the emit:
+builder made these itself (RawTree.bottom_up: LBVH's walk, PLOC's merges, then the
+treelet pass where it ran). Then the emit:
 for range trees (RawTree.contiguous) the child pairs sorted by parent height are written
 in one launch (one host read); other trees take a breadth-first emit that also lays
 leaf primitives out contiguously: one launch set and one read per wide level, the

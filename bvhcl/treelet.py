@@ -1,14 +1,18 @@
 """Treelet restructuring of a raw binary tree (Karras & Aila 2013), on the device
-(kernels/treelet.cl): in one bottom-up walk, every node of more than leaf_size
-primitives rebuilds the TREELET_LEAVES-subtree treelet under it in its SAH-optimal
+(kernels/treelet.cl): in one bottom-up walk, every node that the leaf collapse keeps as
+an inner node rebuilds the TREELET_LEAVES-subtree treelet under it in its SAH-optimal
 arrangement (the leaf collapse included), kept only where it lowers the node's cost.
-A round never raises the tree's SAH and does not depend on the order the device runs
-the walks in. Option treelet_rounds of PLOC (default 1) and LBVH (default 0): both keep
-the raw tree's bottom-up results (builders.BottomUp) current as they build, so the pass
-rewrites the raw tree and those in place and finalize goes on without a bottom-up pass
-of its own.
+Collapsed nodes are left as they are (rebuilding one could stop its parent from
+collapsing and raise the parent's cost), so a round never raises the tree's SAH, and
+the result does not depend on the order the device runs the walks in.
 
-TREELET_LEAVES = 7
+Option treelet_rounds of PLOC (default 1) and LBVH (default 0): both keep the raw
+tree's bottom-up results (builders.BottomUp) current as they build, so the pass
+rewrites the raw tree and those in place and finalize goes on without a bottom-up pass
+of its own (the subtrees no longer cover ranges of the primitive order: finalize's
+breadth-first emit lays them out).
+
+TREELET_LEAVES = 7, as Karras & Aila chose; measured on PLOC trees with a C model of
 the pass (one round, SAH against sweep_sah): 5 leaves bunny 1.065 -> 1.046,
 turbine_blade 1.086 -> 1.057; 6 leaves turbine_blade 1.050; 7 leaves 1.040 and 1.046,
 for ~2.4x the work of 6 (the subset split search is ~3^N)."""
@@ -22,10 +26,11 @@ ROUNDS_MAX = 3
 
 
 def check_rounds(rounds) -> int:
-    if isinstance(rounds, bool) or not isinstance(rounds, int) or not 0 <= rounds <= ROUNDS_MAX:
+    if isinstance(rounds, (bool, np.bool_)) or not isinstance(rounds, (int, np.integer)) \
+            or not 0 <= rounds <= ROUNDS_MAX:
         raise ValueError(f"treelet_rounds: expected an integer in [0, {ROUNDS_MAX}], "
                          f"got {rounds!r}")
-    return rounds
+    return int(rounds)
 
 
 def split_table(leaves: int = TREELET_LEAVES):

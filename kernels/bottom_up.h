@@ -1,6 +1,6 @@
 /* Bottom-up node results shared by finalize.cl raw_bottom_up, lbvh.cl lbvh_apetrei
- * (which builds the LBVH hierarchy and these in the same walk) and ploc.cl (which makes
- * them as clusters merge). */
+ * (which builds the LBVH hierarchy and these in the same walk), ploc.cl (which makes
+ * them as clusters merge) and treelet.cl (which keeps them current as it rearranges). */
 #ifndef BVHCL_BOTTOM_UP_H
 #define BVHCL_BOTTOM_UP_H
 #include "handoff.h"

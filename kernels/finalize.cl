@@ -1,7 +1,7 @@
 /* Raw builder tree -> canonical BVH.
  *
  * Bottom-up (one launch, raw_bottom_up; skipped when the builder made these results
- * itself, RawTree.bottom_up: LBVH, PLOC): exact bounds from primitive boxes, counts,
+ * itself, RawTree.bottom_up: LBVH, PLOC, and the treelet pass after either): exact bounds from primitive boxes, counts,
  * range starts, heights and SAH cost, with the optional SAH leaf collapse. Then one of
  * two emits:
  * - range trees (every subtree covers a contiguous range of the builder's primitive
@@ -10,7 +10,7 @@
  *   meta, ties by raw index), are written in one launch. A child's height is below its
  *   parent's, so every child index is greater than its parent's, with no per-level host
  *   round trip.
- * - other trees (PLOC): a top-down breadth-first emit, one launch set per level, that
+ * - other trees (PLOC, LBVH after the treelet pass): a top-down breadth-first emit, one launch set per level, that
  *   also lays each leaf's primitives out contiguously. */
 #include "bvh.h"
 #include "bottom_up.h"

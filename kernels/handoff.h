@@ -1,5 +1,6 @@
 /* Bottom-up hand-off between work-items (finalize.cl raw_bottom_up, lbvh.cl
- * lbvh_apetrei, collapse.cl bin_bottom_up): one work-item per leaf walks towards the
+ * lbvh_apetrei, collapse.cl bin_bottom_up, treelet.cl treelet_walk): one work-item per
+ * leaf walks towards the
  * root; at each node the second child to arrive (visit counter) combines both children's
  * results, one of which another work-item wrote. For that read to be defined, not merely working in practice:
  * - OpenCL C 2.0 and later, with acq_rel atomics at device scope: the counter increment

@@ -2,7 +2,8 @@
  * tree in Karras 2012's numbering. Raw nodes 0 .. n-2 are the inner nodes (0 is the
  * root), n-1 .. 2n-2 the leaves in sorted order. Equal codes are told apart by their
  * sorted position (the position's bits extend the key), so duplicates split in half
- * and the depth stays within MORTON_BITS + log2(n). The builder runs lbvh_apetrei
+ * and the depth stays within MORTON_BITS + log2(n) (before the optional treelet pass,
+ * treelet.cl, which may deepen it by a few levels). The builder runs lbvh_apetrei
  * (bottom-up, bounds included); lbvh_karras (every inner node finds its range and
  * split from the codes alone) builds the same raw tree and is the tests' reference. */
 #include "bvh.h"

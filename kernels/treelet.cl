@@ -1,7 +1,7 @@
 /* Treelet restructuring (Karras & Aila 2013) of a raw binary tree whose bottom-up
  * results (bottom_up.h: node_box with cost and count, meta) are current: one bottom-up
  * walk (raw_bottom_up's hand-off, handoff.h) in which the second work-item to reach a
- * node of more than leaf_size primitives grows a treelet under it, TREELET_LEAVES
+ * node that stays inner (not collapsed into a leaf) grows a treelet under it, TREELET_LEAVES
  * subtrees found by opening its largest-area descendant again and again, and rebuilds
  * the treelet's inner nodes in the SAH-optimal arrangement of those subtrees (dynamic
  * programming over their subsets). Everything below the node is final when it is
@@ -10,8 +10,8 @@
  * The optimum is found under a relaxed leaf rule: any subset of at most max_leaf_size
  * primitives may become a leaf (bottom_up.h's combine only collapses a node whose
  * children both collapsed). The new arrangement is then costed with combine itself and
- * kept only when it is strictly cheaper than the old one, so a round never raises the
- * tree's SAH. Costs and areas as bottom_up.h (scaled units). */
+ * kept only when it is strictly cheaper than the old one; with the gate in treelet_walk
+ * a round never raises the tree's SAH. Costs and areas as bottom_up.h (scaled units). */
 #include "bvh.h"
 #include "bottom_up.h"
 
@@ -214,9 +214,13 @@ ALWAYS_INLINE bool restructure(uint p, uint2 c, Box old, global uint2 *raw,
 }
 
 /* One work-item per raw leaf in [leaf_begin, leaf_end), walking towards the root; at
- * each inner node the second child to arrive restructures the treelet under it (nodes
- * of more than leaf_size primitives: smaller ones are leaves anyway) or else recombines
- * it from its children, whose costs treelets below may have lowered. */
+ * each inner node the second child to arrive recombines it from its children (whose
+ * costs treelets below may have lowered) and, where combine keeps it an inner node,
+ * restructures the treelet under it. Not where combine collapses it: its cost is then
+ * the leaf's whatever the arrangement, and a rebuilt (inner) node there would stop its
+ * parent from collapsing, which can raise the parent's cost (leaf_size 1, 4 triangles:
+ * +4%, tests). Every ancestor of a rebuilt node is then an inner node too, whose cost
+ * only falls with its children's: a round never raises the SAH. */
 kernel void treelet_walk(global uint2 *raw, uint leaf_begin, uint leaf_end,
                          global const uint *parent, global uint *visits,
                          global Box *node_box, global uint2 *meta, float trav_cost,
@@ -238,7 +242,7 @@ kernel void treelet_walk(global uint2 *raw, uint leaf_begin, uint leaf_end,
         uint2 m;
         combine(load_box(node_box, c.x), handoff_load_uint2(meta + c.x),
                 load_box(node_box, c.y), handoff_load_uint2(meta + c.y), cm, &b, &m);
-        bool rebuilt = unpack_count(b.hi.w) > leaf_size &&
+        bool rebuilt = !(m.y & IS_LEAF) &&
                        restructure(p, c, b, raw, node_box, meta, cm, split_pairs, split_first);
         if (!rebuilt) store_node(node_box, meta, p, b, m);
         cur = p;

@@ -46,18 +46,21 @@ def test_basic_device_builds_and_traces():
     check_build(bvhcl.build(mesh, method="midpoint", device="basic"), mesh, n_random=500, camera=16)
 
 
-@pytest.mark.parametrize("method", ["ploc", "lbvh", "binned_sah"])
+@pytest.mark.parametrize("method", ["ploc", "lbvh", "lbvh+treelets", "binned_sah"])
 def test_basic_device_builds_the_same_trees(method, monkeypatch):
     """One thread (basic) and two (pthread) give the same tree bit for bit: PLOC's tail
     runs its two tops as two work-groups at once on pthread and one after the other on
-    basic (a small TAIL, so the parallel iterations run too)."""
+    basic (a small TAIL, so the parallel iterations run too), and the treelet pass (PLOC's
+    default, LBVH's option) reaches nodes in another order."""
+    method, _, treelets = method.partition("+")
+    opts = {"treelet_rounds": 1} if treelets else {}
     if not any("basic" in d.name.lower() for d in bvhcl.devices()):
         pytest.skip("PoCL basic device not enabled (POCL_DEVICES)")
     from bvhcl.builders import ploc
     monkeypatch.setattr(ploc, "TAIL", 700)
     mesh = scenes.random_soup(5000, seed=3)
-    a = bvhcl.build(mesh, method=method)
-    b = bvhcl.build(mesh, method=method, device="basic")
+    a = bvhcl.build(mesh, method=method, **opts)
+    b = bvhcl.build(mesh, method=method, device="basic", **opts)
     assert a.nodes.tobytes() == b.nodes.tobytes()
     assert np.array_equal(a.prim_ids, b.prim_ids)
 
@@ -148,17 +151,19 @@ kernel void which_path(global uint *out)
         assert dev.read(buf, np.uint32, 1)[0] == want, std
 
 
-@pytest.mark.parametrize("method", ["lbvh", "ploc", "binned_sah"])
+@pytest.mark.parametrize("method", ["lbvh", "lbvh+treelets", "ploc", "binned_sah"])
 def test_handoff_paths_build_the_same_tree(method, monkeypatch):
     """The OpenCL 1.2 hand-off (atomics on the exchanged data, as Oclgrind runs it) and
     the acq_rel one give the same binary and wide trees on the same device, and the
     same boxes after a full refit (refit_walk)."""
+    method, _, treelets = method.partition("+")
+    opts = {"treelet_rounds": 1} if treelets else {}
     mesh = scenes.icosphere(4)
     moved = mesh.vertices * np.float32(1.5) + np.sin(mesh.vertices[:, ::-1] * 7).astype(np.float32)
     dev = bvhcl.get_device()
     trees = []
     for _ in handoff_paths(dev, monkeypatch):
-        b = bvhcl.build(mesh, method=method, device=dev)
+        b = bvhcl.build(mesh, method=method, device=dev, **opts)
         trees.append((b.nodes.tobytes(), b.prim_ids.tobytes(),
                       b.collapse(8).nodes.tobytes(), b.collapse(4, method="greedy").nodes.tobytes(),
                       b.refit(moved).nodes.tobytes()))

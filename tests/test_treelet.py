@@ -11,7 +11,7 @@ import pytest
 
 import bvhcl
 from bvhcl import geometry, scenes, treelet
-from bvhcl.builders import BUILDERS, LeafPolicy
+from bvhcl.builders import BUILDERS, BottomUp, LeafPolicy, collapse_rule
 from bvhcl.cost import CostModel
 from bvhcl.device import Timer
 
@@ -73,7 +73,7 @@ class _Model:
             if self.raw[p][0] & RAW_LEAF:
                 continue
             old = self.combine(*(self.node[c] for c in self.raw[p]))
-            if not (old[2] > self.ls and self.restructure(p, old)):
+            if old[4] or not self.restructure(p, old):       # collapsed: left as it is
                 self.node[p] = old
         root = self.node[0]
         return root[3] / _area(root[0], root[1])
@@ -218,6 +218,97 @@ def _slivers(n):
     d = rng.normal(size=(n, 3))
     tri = np.stack([a, a + d, a + d * (1 + 1e-4) + 1e-5], axis=1)
     return bvhcl.Mesh.from_triangles(tri)
+
+
+def _random_raw_tree(n, rng):
+    """A raw tree of n leaves at [n - 1, 2n - 1) (as PLOC's and LBVH's), inner nodes
+    n - 2 .. 0 made by merging random pairs, root 0."""
+    raw = np.zeros((2 * n - 1, 2), np.uint32)
+    raw[n - 1:, 0] = RAW_LEAF | np.arange(n, dtype=np.uint32)
+    raw[n - 1:, 1] = 1
+    live = list(range(n - 1, 2 * n - 1))
+    for node in range(n - 2, -1, -1):
+        a = live.pop(int(rng.integers(len(live))))
+        b = live.pop(int(rng.integers(len(live))))
+        raw[node] = (a, b)
+        live.append(node)
+    return raw
+
+
+def _bottom_up(dev, raw_buf, n_raw, boxes_buf, rule):
+    fin = dev.kernels("finalize.cl")
+    parent = dev.empty(4 * n_raw)
+    dev.run(fin["raw_parents"], n_raw, raw_buf, n_raw, parent)
+    bu = BottomUp(dev, n_raw)
+    dev.run(fin["raw_bottom_up"], n_raw, raw_buf, n_raw, None, boxes_buf, 1, parent,
+            dev.zeros(4 * n_raw), bu.box, bu.meta, *rule)
+    return bu
+
+
+def _root_sah(dev, bu):
+    root = dev.read(bu.box, np.float32, 8).reshape(2, 4).astype(np.float64)
+    return root[0, 3] / _area(root[0, :3], root[1, :3])
+
+
+def _leaves_under_root(raw):
+    seen, stack = [], [0]
+    while stack:
+        x = stack.pop()
+        if raw[x, 0] & RAW_LEAF:
+            seen.append(int(raw[x, 0] & ~np.uint32(RAW_LEAF)))
+        else:
+            stack += [int(raw[x, 0]), int(raw[x, 1])]
+    return sorted(seen)
+
+
+@pytest.mark.parametrize("policy,costs", [((1, 8), (1.0, 1.0)), ((2, 8), (1.0, 1.0)),
+                                          ((2, 6), (1.5, 0.8)), ((4, 8), (1.0, 1.0))])
+def test_pass_on_random_trees(device, policy, costs):
+    """Random raw trees over random boxes, the pass run directly: the SAH never rises,
+    round after round; every leaf stays under the root exactly once; the pass leaves
+    exactly the bottom-up results raw_bottom_up computes over the new raw tree; one
+    round gives the float64 model's SAH. Also the 4-leaf tree where restructuring a node
+    that combine collapses raised the root's cost by 4% (leaf_size 1), before the
+    gate."""
+    rng = np.random.default_rng(11)
+    rule = collapse_rule(LeafPolicy(*policy), CostModel(*costs), True, 1.0)
+    cases = []
+    for n in (300, 2000):
+        lo = rng.random((n, 3)).astype(np.float32)
+        hi = lo + (rng.random((n, 3)) ** 3 * 0.3).astype(np.float32)
+        cases.append((_random_raw_tree(n, rng), lo, hi))
+    lo = np.array([[.003, .024, .026], [.018, .020, .017], [.030, .027, .016], [.042, .032, .008]],
+                  np.float32)
+    hi = np.array([[.932, .164, .627], [.727, .962, .998], [.619, .963, .106], [1.036, .773, .985]],
+                  np.float32)
+    raw4 = np.array([[1, 6], [2, 5], [3, 4]] + [[RAW_LEAF | k, 1] for k in range(4)], np.uint32)
+    cases.append((raw4, lo, hi))
+    for raw, lo, hi in cases:
+        n_raw, n = len(raw), len(lo)
+        boxes = np.zeros((n, 2, 4), np.float32)
+        boxes[:, 0, :3], boxes[:, 1, :3] = lo, hi
+        raw_buf, boxes_buf = device.to_device(raw), device.to_device(boxes)
+        bu = _bottom_up(device, raw_buf, n_raw, boxes_buf, rule)
+        last = _root_sah(device, bu)
+        if n <= 300:
+            node_lo, node_hi = np.zeros((n_raw, 3)), np.zeros((n_raw, 3))
+            node_lo[n - 1:], node_hi[n - 1:] = lo, hi       # raw leaf n - 1 + k: box k
+            model = _Model(raw, node_lo, node_hi, *costs, *policy)
+            want = model.run()
+        for rounds in (1, 2):
+            treelet.restructure(device, raw_buf, n_raw, n - 1, n_raw, bu, rule, 1, Timer())
+            sah = _root_sah(device, bu)
+            assert sah <= last * (1 + 1e-6), (n, rounds, sah, last)
+            if rounds == 1 and n <= 300:
+                assert sah == pytest.approx(want, rel=1e-4), n
+            last = sah
+            new_raw = device.read(raw_buf, np.uint32, 2 * n_raw).reshape(-1, 2)
+            assert _leaves_under_root(new_raw) == list(range(n))
+            ref = _bottom_up(device, raw_buf, n_raw, boxes_buf, rule)
+            for name, got, want_buf, k in (("box", bu.box, ref.box, 8), ("meta", bu.meta, ref.meta, 2)):
+                g = device.read(got, np.uint32, k * n_raw)
+                w = device.read(want_buf, np.uint32, k * n_raw)
+                assert (g == w).all(), (n, rounds, name)
 
 
 @pytest.mark.parametrize("method", ["ploc", "lbvh"])

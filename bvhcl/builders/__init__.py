@@ -48,7 +48,8 @@ class BottomUp:
     """Per raw node results of the bottom-up pass (kernels/bottom_up.h): boxes carrying
     SAH cost and count in their w lanes, and meta = (range start, height | IS_LEAF).
     finalize's raw_bottom_up computes them, or the builder itself: LBVH in the walk that
-    builds its hierarchy, PLOC as its clusters merge."""
+    builds its hierarchy, PLOC as its clusters merge; the treelet pass (bvhcl.treelet)
+    keeps them current as it rearranges either builder's tree."""
 
     def __init__(self, dev, n_raw):
         self.box = dev.handoff_buffer(32 * n_raw)
