@@ -445,8 +445,9 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
     largest leaf that SAH termination or collapse may make. traversal_cost (1.0),
     intersection_cost (1.0): the SAH cost model. Other keyword options go to the builder.
     At most 2^30 - 1 faces (ValueError above). A tree deeper than traversal can go
-    (traverse.MAX_DEPTH, 255; PLOC on long chains of nested triangles) is built again
-    with DEPTH_FALLBACK, with a RuntimeWarning."""
+    (traverse.MAX_DEPTH, 255) is built again, with a RuntimeWarning: without the
+    treelet pass where it ran (treelet_rounds, which can deepen a tree), else (PLOC on
+    long chains of nested triangles) with DEPTH_FALLBACK."""
     mesh = as_mesh(mesh)
     if method == "auto":
         return _build_auto(mesh, leaf_size, device, options, max_leaf_size=max_leaf_size,
@@ -487,6 +488,15 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
         # upload used to crash the process)
         dev.finish()
         raise
+    if fin.depth > traverse.MAX_DEPTH and opts.get("treelet_rounds"):
+        # the treelet pass can deepen a tree (bvhcl.treelet); the same builder without it
+        # keeps the method (PLOC chooses its top within the limit)
+        warnings.warn(f"method {method!r}: the tree's depth {fin.depth} after the treelet "
+                      f"pass exceeds the traversal's limit {traverse.MAX_DEPTH}; built "
+                      "again with treelet_rounds=0", RuntimeWarning, stacklevel=2)
+        return build(mesh, method, leaf_size, dev, max_leaf_size=max_leaf_size,
+                     traversal_cost=traversal_cost, intersection_cost=intersection_cost,
+                     **{**options, "treelet_rounds": 0})
     if fin.depth > traverse.MAX_DEPTH and method != DEPTH_FALLBACK:
         # only a clustering builder gets here (PLOC on nested triangles: one merge per
         # level); binned SAH bounds its depth (DEPTH_GUARD)

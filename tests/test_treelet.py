@@ -317,3 +317,17 @@ def test_bad_rounds(method, bad):
     with pytest.raises(ValueError, match="treelet_rounds"):
         bvhcl.build(scenes.icosphere(1), method=method, treelet_rounds=bad)
 
+
+
+def test_too_deep_after_treelets_builds_again_without(monkeypatch):
+    """A tree the treelet pass leaves deeper than traversal goes is built again by the
+    same builder without the pass (here with a lowered limit: 600 nested triangles give
+    PLOC depth 13 without treelets, 27 with one round)."""
+    from bvhcl import traverse
+    mesh = _nested_triangles(600, 1.02)
+    assert bvhcl.build(mesh, method="ploc").depth > 20
+    monkeypatch.setattr(traverse, "MAX_DEPTH", 20)
+    with pytest.warns(RuntimeWarning, match="after the treelet pass exceeds .* treelet_rounds=0"):
+        bvh = bvhcl.build(mesh, method="ploc")
+    assert bvh.method == "ploc" and bvh.options["treelet_rounds"] == 0 and bvh.depth <= 20
+    bvh.validate()
