@@ -101,3 +101,12 @@ def handoff_paths(dev, monkeypatch):
     for std in ("CL3.0", "CL1.2"):
         monkeypatch.setattr(dev, "cl_std", std)
         yield std
+
+
+def nested_triangles(n, ratio):
+    """n right triangles sharing a corner, each `ratio` times the last and 1e-3 above
+    it: PLOC merges one of them per level (deep trees)."""
+    s = ratio ** np.arange(n)
+    base = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float64)
+    tri = base[None] * s[:, None, None] + np.array([0, 0, 1e-3]) * np.arange(n)[:, None, None]
+    return bvhcl.Mesh.from_triangles(tri)

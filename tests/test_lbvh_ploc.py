@@ -12,7 +12,7 @@ import bvhcl
 from bvhcl import geometry, scenes
 from bvhcl.device import Timer
 
-from helpers import check_build, check_contract, handoff_paths
+from helpers import check_build, check_contract, handoff_paths, nested_triangles
 
 METHODS = ["lbvh", "ploc"]
 PLAIN = {"treelet_rounds": 0}   # PLOC's clustering and top alone, no treelet pass
@@ -365,21 +365,12 @@ def test_ploc_sah_top_never_costs_more(monkeypatch):
         assert (with_top.nodes.tobytes() == plain.nodes.tobytes()) == keeps_ploc, mesh.n_faces
 
 
-def _nested_triangles(n, ratio):
-    """n right triangles sharing a corner, each `ratio` times the last and 1e-3 above
-    it: PLOC merges one of them per level."""
-    s = ratio ** np.arange(n)
-    base = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float64)
-    tri = base[None] * s[:, None, None] + np.array([0, 0, 1e-3]) * np.arange(n)[:, None, None]
-    return bvhcl.Mesh.from_triangles(tri)
-
-
 def test_ploc_sah_top_replaces_a_top_too_deep_to_trace():
     """PLOC's own top over 300 nested triangles is cheaper but 299 levels deep, beyond
     traversal's 255; the sweep's (17 levels) is kept instead, so the build needs no
     fallback to binned SAH."""
     n = 300
-    mesh = _nested_triangles(n, 1.05)
+    mesh = nested_triangles(n, 1.05)
     with warnings.catch_warnings():
         warnings.simplefilter("error")            # no depth fallback warning
         bvh = bvhcl.build(mesh, method="ploc", leaf_size=1, max_leaf_size=1)
@@ -471,7 +462,7 @@ def test_ploc_largest_leaves(chain, monkeypatch):
     from bvhcl.builders import ploc
     if chain:
         monkeypatch.setattr(ploc, "SAH_TOP", False)
-        mesh = _nested_triangles(200, 1.02)
+        mesh = nested_triangles(200, 1.02)
     else:
         mesh = scenes.random_soup(3000, seed=6)
     bvh = bvhcl.build(mesh, method="ploc", leaf_size=64, max_leaf_size=64)
@@ -486,7 +477,7 @@ def test_ploc_too_deep_to_trace_falls_back(monkeypatch):
     # treelet pass, which trades depth for SAH here, one of 27.)
     from bvhcl.builders import ploc
     n = 600
-    mesh = _nested_triangles(n, 1.02)
+    mesh = nested_triangles(n, 1.02)
     with_top = bvhcl.build(mesh, method="ploc", **PLAIN)
     treelets = bvhcl.build(mesh, method="ploc")
     assert treelets.method == "ploc" and with_top.depth < treelets.depth <= 40

@@ -12,10 +12,10 @@ import pytest
 import bvhcl
 from bvhcl import geometry, scenes, treelet
 from bvhcl.builders import BUILDERS, BottomUp, LeafPolicy, collapse_rule
-from bvhcl.cost import CostModel
+from bvhcl.cost import CostModel, box_areas
 from bvhcl.device import Timer
 
-from helpers import check_build
+from helpers import check_build, nested_triangles
 
 RAW_LEAF = 0x80000000
 
@@ -36,8 +36,7 @@ def test_split_table_lists_every_split_once():
 
 
 def _area(lo, hi):
-    d = np.maximum(hi - lo, 0.0)
-    return 2.0 * (d[0] * d[1] + d[1] * d[2] + d[2] * d[0])
+    return float(box_areas(np.asarray(lo)[None], np.asarray(hi)[None])[0])
 
 
 class _Model:
@@ -177,13 +176,6 @@ def test_pass_matches_numpy_model(device, method, scene, policy, costs):
     check_build(got, mesh, n_random=500, camera=8)
 
 
-def _nested_triangles(n, ratio):
-    s = ratio ** np.arange(n)
-    base = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float64)
-    tri = base[None] * s[:, None, None] + np.array([0, 0, 1e-3]) * np.arange(n)[:, None, None]
-    return bvhcl.Mesh.from_triangles(tri)
-
-
 @pytest.mark.parametrize("method", ["ploc", "lbvh"])
 @pytest.mark.parametrize("scene", ["identical", "flat", "offset", "nested", "default", "tiny",
                                    "slivers"])
@@ -193,7 +185,7 @@ def test_rounds_never_raise_sah(method, scene):
     mesh = {"identical": lambda: scenes.identical(3000),
             "flat": lambda: scenes.grid(24, 24),
             "offset": lambda: scenes.offset(scenes.icosphere(3), 1e6),
-            "nested": lambda: _nested_triangles(300, 1.05),
+            "nested": lambda: nested_triangles(300, 1.05),
             "default": scenes.default_scene,
             "tiny": lambda: _scaled(scenes.icosphere(3), 1e-6),
             "slivers": lambda: _slivers(2000)}[scene]()
@@ -324,7 +316,7 @@ def test_too_deep_after_treelets_builds_again_without(monkeypatch):
     same builder without the pass (here with a lowered limit: 600 nested triangles give
     PLOC depth 13 without treelets, 27 with one round)."""
     from bvhcl import traverse
-    mesh = _nested_triangles(600, 1.02)
+    mesh = nested_triangles(600, 1.02)
     assert bvhcl.build(mesh, method="ploc").depth > 20
     monkeypatch.setattr(traverse, "MAX_DEPTH", 20)
     with pytest.warns(RuntimeWarning, match="after the treelet pass exceeds .* treelet_rounds=0"):
