@@ -3,7 +3,7 @@
  * root), n-1 .. 2n-2 the leaves in sorted order. Equal codes are told apart by their
  * sorted position (the position's bits extend the key), so duplicates split in half
  * and the depth stays within MORTON_BITS + log2(n) (before the optional treelet pass,
- * treelet.cl, which may deepen it by a few levels). The builder runs lbvh_apetrei
+ * treelet.cl, which may deepen it: 600 nested triangles 13 -> 27 levels under PLOC). The builder runs lbvh_apetrei
  * (bottom-up, bounds included); lbvh_karras (every inner node finds its range and
  * split from the codes alone) builds the same raw tree and is the tests' reference. */
 #include "bvh.h"

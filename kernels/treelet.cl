@@ -219,8 +219,10 @@ ALWAYS_INLINE bool restructure(uint p, uint2 c, Box old, global uint2 *raw,
  * restructures the treelet under it. Not where combine collapses it: its cost is then
  * the leaf's whatever the arrangement, and a rebuilt (inner) node there would stop its
  * parent from collapsing, which can raise the parent's cost (leaf_size 1, 4 triangles:
- * +4%, tests). Every ancestor of a rebuilt node is then an inner node too, whose cost
- * only falls with its children's: a round never raises the SAH. */
+ * +4%, tests). With the gate no node goes from collapsed to inner: a collapsed node
+ * keeps its children and cost, an inner one (more than leaf_size primitives, so never
+ * forced to collapse) only gets cheaper, as its cost falls with its children's and it
+ * collapses only where the leaf is no dearer; so a round never raises the SAH. */
 kernel void treelet_walk(global uint2 *raw, uint leaf_begin, uint leaf_end,
                          global const uint *parent, global uint *visits,
                          global Box *node_box, global uint2 *meta, float trav_cost,

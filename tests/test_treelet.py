@@ -1,9 +1,11 @@
 """Treelet restructuring (bvhcl/treelet.py, kernels/treelet.cl), PLOC's default last
 pass and LBVH's option: the split table, a numpy model of the pass (the same treelets,
-the same optimal arrangement, the same acceptance rule) on both builders' raw trees, the pass never raising the
-SAH, round after round, on the stress scenes, and its option's errors. Bit-identical
-results on both PoCL devices: test_device.py; its bottom-up results against
-finalize's, on both hand-off paths: test_lbvh_ploc.py."""
+the same optimal arrangement, the same acceptance rule) on both builders' raw trees and
+on random raw trees (where it also never raises the SAH over two rounds and leaves
+finalize's bottom-up results), the stress scenes over 0-3 rounds, the rebuild without
+the pass of a tree it made too deep, and its option's errors. Bit-identical results on
+both PoCL devices: test_device.py; its bottom-up results against finalize's, on both
+hand-off paths: test_lbvh_ploc.py."""
 import warnings
 
 import numpy as np
@@ -290,7 +292,9 @@ def test_pass_on_random_trees(device, policy, costs):
         for rounds in (1, 2):
             treelet.restructure(device, raw_buf, n_raw, n - 1, n_raw, bu, rule, 1, Timer())
             sah = _root_sah(device, bu)
-            assert sah <= last * (1 + 1e-6), (n, rounds, sah, last)
+            assert sah <= last, (n, rounds, sah, last)       # exactly: costs are monotone
+            if rounds == 1 and n > 4:
+                assert sah < last * 0.99, (n, sah, last)      # and it does something
             if rounds == 1 and n <= 300:
                 assert sah == pytest.approx(want, rel=1e-4), n
             last = sah

@@ -16,8 +16,9 @@ the rest shares one 10-bit cell). Flat axes give their bits to the others.
 treelet_rounds (0): rounds of treelet restructuring after the walk (bvhcl.treelet, as
 PLOC's default 1); 0 keeps LBVH the fastest build. One round, against sweep_sah's SAH
 (bench/bench_lbvh_ploc.py): bunny 1.184 -> 1.057, turbine_blade 1.306 -> 1.086, Sponza
-1.303 -> 0.924, geometric mean over the shared meshes 1.262 -> 1.020, for 3-4.6x LBVH's
-build time (bunny 8.2 -> 30.1 ms, Sponza 22.2 -> 101.9)."""
+1.303 -> 0.924, geometric mean over the shared meshes 1.262 -> 1.020, for 1.1-2.8x
+LBVH's build time below ~22k triangles and 3-4.6x above (bunny 8.2 -> 30.1 ms, Sponza
+22.2 -> 101.9)."""
 from __future__ import annotations
 
 import numpy as np
