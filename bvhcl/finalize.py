@@ -43,15 +43,11 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
     ks = dev.kernels("finalize.cl")
     bu = tree.bottom_up
     if bu is None:
-        parent = dev.empty(4 * n_raw)
-        dev.run(ks["raw_parents"], n_raw, tree.raw, n_raw, parent, timer=timer, stage="finalize")
-        visits = dev.zeros(4 * n_raw)
-        bu = BottomUp(dev, n_raw)
         in_order = tree.boxes_in_order is not None
-        dev.run(ks["raw_bottom_up"], n_raw, tree.raw, n_raw, tree.prim_order,
-                tree.boxes_in_order if in_order else geom.boxes, in_order, parent, visits,
-                bu.box, bu.meta, *collapse_rule(policy, cost, tree.sah_collapse, geom.area_scale),
-                timer=timer, stage="finalize")
+        bu = raw_bottom_up(dev, tree.raw, n_raw, tree.prim_order,
+                           tree.boxes_in_order if in_order else geom.boxes, in_order,
+                           collapse_rule(policy, cost, tree.sah_collapse, geom.area_scale),
+                           timer)
     if tree.contiguous:
         nodes, n_nodes, prims, depth = _emit_range(geom, tree, bu, ks, timer)
     else:
@@ -64,6 +60,20 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
     scale = tri_scale(root["lo"][0], root["hi"][0]) if n_nodes else 1.0
     scale_triangles(dev, tris, geom.n, scale, timer)
     return Finalized(n_nodes, host_prims, nodes, prims, tris, depth, scale)
+
+
+def raw_bottom_up(dev, raw, n_raw: int, prim_order, prim_boxes, boxes_in_order: bool, rule,
+                  timer=None, stage: str = "finalize") -> BottomUp:
+    """The bottom-up results of a raw tree (kernels/finalize.cl raw_parents, then
+    raw_bottom_up): prim_boxes indexed by face through prim_order, or by position when
+    boxes_in_order (prim_order may then be None); rule: builders.collapse_rule's tuple."""
+    ks = dev.kernels("finalize.cl")
+    parent = dev.empty(4 * n_raw)
+    dev.run(ks["raw_parents"], n_raw, raw, n_raw, parent, timer=timer, stage=stage)
+    bu = BottomUp(dev, n_raw)
+    dev.run(ks["raw_bottom_up"], n_raw, raw, n_raw, prim_order, prim_boxes, boxes_in_order,
+            parent, dev.zeros(4 * n_raw), bu.box, bu.meta, *rule, timer=timer, stage=stage)
+    return bu
 
 
 def _emit_range(geom, tree, bu, ks, timer):

@@ -19,7 +19,6 @@ for ~2.4x the work of 6 (the subset split search is ~3^N)."""
 from __future__ import annotations
 
 import numpy as np
-import pyopencl as cl
 
 TREELET_LEAVES = 7
 ROUNDS_MAX = 3
@@ -71,12 +70,10 @@ def restructure(dev, raw, n_raw: int, leaf_begin: int, leaf_end: int, bottom_up,
         _TABLES[dev] = tuple(dev.to_device(a) for a in split_table())
     pairs, first = _TABLES[dev]
     parent = dev.empty(4 * n_raw)
-    visits = dev.empty(4 * n_raw)
     for _ in range(rounds):
         # parents again each round: the last one rearranged them
         dev.run(raw_parents, n_raw, raw, n_raw, parent, timer=timer, stage=stage)
-        cl.enqueue_fill_buffer(dev.queue, visits, np.uint32(0), 0, 4 * n_raw)
         dev.run(ks["treelet_walk"], leaf_end - leaf_begin, raw, leaf_begin, leaf_end, parent,
-                visits, bottom_up.box, bottom_up.meta, *rule, pairs, first, timer=timer,
-                stage=stage)
+                dev.zeros(4 * n_raw), bottom_up.box, bottom_up.meta, *rule, pairs, first,
+                timer=timer, stage=stage)
 

@@ -11,6 +11,7 @@ import pytest
 import bvhcl
 from bvhcl import geometry, scenes
 from bvhcl.device import Timer
+from bvhcl.finalize import raw_bottom_up
 
 from helpers import check_build, check_contract, handoff_paths, nested_triangles
 
@@ -401,19 +402,17 @@ def test_apetrei_walk_equals_karras_and_finalize(bits, case, monkeypatch):
     dev = bvhcl.get_device()
     n_raw = 2 * n - 1
     for std in handoff_paths(dev, monkeypatch):
-        ks, fin = dev.kernels("lbvh.cl", MORTON_BITS=bits), dev.kernels("finalize.cl")
+        ks = dev.kernels("lbvh.cl", MORTON_BITS=bits)
         cb, bb = dev.to_device(codes), dev.to_device(boxes)
         out = {}
         for how in ("karras", "apetrei"):
             raw = dev.empty(8 * n_raw)
-            box, meta = dev.handoff_buffer(32 * n_raw), dev.handoff_buffer(8 * n_raw)
             if how == "karras":
-                parent = dev.empty(4 * n_raw)
                 dev.run(ks["lbvh_karras"], n, cb, n, raw)
-                dev.run(fin["raw_parents"], n_raw, raw, n_raw, parent)
-                dev.run(fin["raw_bottom_up"], n_raw, raw, n_raw, None, bb, 1, parent,
-                        dev.zeros(4 * n_raw), box, meta, *rule)
+                bu = raw_bottom_up(dev, raw, n_raw, None, bb, True, rule)
+                box, meta = bu.box, bu.meta
             else:
+                box, meta = dev.handoff_buffer(32 * n_raw), dev.handoff_buffer(8 * n_raw)
                 dev.run(ks["lbvh_apetrei"], n, cb, n, bb, dev.handoff_buffer(8 * n),
                         dev.zeros(4 * n), raw, box, meta, *rule)
             out[how] = [dev.read(raw, np.uint32, 2 * n_raw), dev.read(box, np.uint32, 8 * n_raw),
@@ -441,14 +440,11 @@ def test_builder_bottom_up_equals_finalize(method, scene, monkeypatch):
     for std in handoff_paths(dev, monkeypatch):
         geom = geometry.upload(dev, mesh, Timer())
         tree = BUILDERS[method].build(geom, policy, cost, Timer(), **opts)
-        n_raw, fin = tree.n_raw, dev.kernels("finalize.cl")
-        parent = dev.empty(4 * n_raw)
-        box, meta = dev.handoff_buffer(32 * n_raw), dev.handoff_buffer(8 * n_raw)
-        dev.run(fin["raw_parents"], n_raw, tree.raw, n_raw, parent)
-        dev.run(fin["raw_bottom_up"], n_raw, tree.raw, n_raw, tree.prim_order, geom.boxes, 0,
-                parent, dev.zeros(4 * n_raw), box, meta, *collapse_rule(policy, cost, True, geom.area_scale))
-        for name, want, got in (("node_box", box, tree.bottom_up.box),
-                                ("meta", meta, tree.bottom_up.meta)):
+        n_raw = tree.n_raw
+        ref = raw_bottom_up(dev, tree.raw, n_raw, tree.prim_order, geom.boxes, False,
+                            collapse_rule(policy, cost, True, geom.area_scale))
+        for name, want, got in (("node_box", ref.box, tree.bottom_up.box),
+                                ("meta", ref.meta, tree.bottom_up.meta)):
             w = dev.read(want, np.uint32, (8 if name == "node_box" else 2) * n_raw)
             g = dev.read(got, np.uint32, len(w))
             assert (g == w).all(), (std, name, int(np.flatnonzero(g != w)[0]))

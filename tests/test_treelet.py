@@ -13,9 +13,10 @@ import pytest
 
 import bvhcl
 from bvhcl import geometry, scenes, treelet
-from bvhcl.builders import BUILDERS, BottomUp, LeafPolicy, collapse_rule
+from bvhcl.builders import BUILDERS, LeafPolicy, collapse_rule
 from bvhcl.cost import CostModel, box_areas
 from bvhcl.device import Timer
+from bvhcl.finalize import raw_bottom_up
 
 from helpers import check_build, nested_triangles
 
@@ -229,16 +230,6 @@ def _random_raw_tree(n, rng):
     return raw
 
 
-def _bottom_up(dev, raw_buf, n_raw, boxes_buf, rule):
-    fin = dev.kernels("finalize.cl")
-    parent = dev.empty(4 * n_raw)
-    dev.run(fin["raw_parents"], n_raw, raw_buf, n_raw, parent)
-    bu = BottomUp(dev, n_raw)
-    dev.run(fin["raw_bottom_up"], n_raw, raw_buf, n_raw, None, boxes_buf, 1, parent,
-            dev.zeros(4 * n_raw), bu.box, bu.meta, *rule)
-    return bu
-
-
 def _root_sah(dev, bu):
     root = dev.read(bu.box, np.float32, 8).reshape(2, 4).astype(np.float64)
     return root[0, 3] / _area(root[0, :3], root[1, :3])
@@ -282,7 +273,7 @@ def test_pass_on_random_trees(device, policy, costs):
         boxes = np.zeros((n, 2, 4), np.float32)
         boxes[:, 0, :3], boxes[:, 1, :3] = lo, hi
         raw_buf, boxes_buf = device.to_device(raw), device.to_device(boxes)
-        bu = _bottom_up(device, raw_buf, n_raw, boxes_buf, rule)
+        bu = raw_bottom_up(device, raw_buf, n_raw, None, boxes_buf, True, rule)
         last = _root_sah(device, bu)
         if n <= 300:
             node_lo, node_hi = np.zeros((n_raw, 3)), np.zeros((n_raw, 3))
@@ -300,7 +291,7 @@ def test_pass_on_random_trees(device, policy, costs):
             last = sah
             new_raw = device.read(raw_buf, np.uint32, 2 * n_raw).reshape(-1, 2)
             assert _leaves_under_root(new_raw) == list(range(n))
-            ref = _bottom_up(device, raw_buf, n_raw, boxes_buf, rule)
+            ref = raw_bottom_up(device, raw_buf, n_raw, None, boxes_buf, True, rule)
             for name, got, want_buf, k in (("box", bu.box, ref.box, 8), ("meta", bu.meta, ref.meta, 2)):
                 g = device.read(got, np.uint32, k * n_raw)
                 w = device.read(want_buf, np.uint32, k * n_raw)
