@@ -11,8 +11,9 @@ two >= extent / 255), then uchar8 rows qlo_x qlo_y qlo_z qhi_x qhi_y qhi_z, uint
 uchar8 count. A child's box is p + q * s, rounded outwards when quantised (checked in
 float32 as the kernel computes it: every dequantised box contains the exact one) and
 empty slots get qlo = 255, qhi = 0 (an inverted box no ray enters). The kernel is
-kernels/traverse_wide.cl with its node reads replaced (patched here at run time, so it
-follows every change to the real kernel): a slab plane is (q * s + (p - o)) * inv.
+kernels/traverse_wide.cl (its walk: wide_walk.h) with its node reads replaced (patched
+here at run time, so it follows every change to the real kernel): a slab plane is
+(q * s + (p - o)) * inv.
 Both layouts are timed interleaved run by run (kernel time, median of --runs).
 """
 from __future__ import annotations
@@ -87,8 +88,8 @@ def _patch(src: str) -> str:
         global const ulong *qq = (global const ulong *)(qb + 32);
         global const uint *pc = (global const uint *)(qb + 80);
         global const uchar *pcount = qb + 112;
-        floatW dox = (floatW)(qp.x - ray.org.x), doy = (floatW)(qp.y - ray.org.y);
-        floatW doz = (floatW)(qp.z - ray.org.z);
+        floatW dox = (floatW)(qp.x - ray->org.x), doy = (floatW)(qp.y - ray->org.y);
+        floatW doz = (floatW)(qp.z - ray->org.z);
         floatW qsx = (floatW)(qs.x), qsy = (floatW)(qs.y), qsz = (floatW)(qs.z);
 #define QROW(r, sc, dd) (convert_float8(as_uchar8(qq[r])) * sc + dd)"""),
         ("(p[nx] - ox) * ix", "QROW(nx, qsx, dox) * ix"),

@@ -1,6 +1,7 @@
 """Wide BVHs (4 or 8 children per node): collapse from the binary tree
-(kernels/collapse.cl), traversal with vector box tests (kernels/traverse_wide.cl),
-checks, metrics and file format.
+(kernels/collapse.cl), traversal of ray packets (kernels/traverse_packet.cl) and of
+single rays with vector box tests (kernels/traverse_wide.cl, wide_walk.h), checks,
+metrics and file format.
 
 Collapse methods:
   "sah"    SAH-optimal collapse (Ylitie, Karras, Laine 2017): dynamic programming over
@@ -157,26 +158,32 @@ class WideBVH(DeviceSyncedNodes):
 
     # --- queries -------------------------------------------------------------------
     def intersect(self, origins, directions, tmin=0.0, tmax=np.inf, *, uv=True,
-                  return_steps=False, device=None, local_size=LOCAL_SIZE) -> Hits:
+                  return_steps=False, device=None, packets=True,
+                  local_size=LOCAL_SIZE) -> Hits:
         """Closest hit per ray, as BVH.intersect (steps: wide nodes visited, triangles
-        tested)."""
+        tested). packets (default True): trace 8 consecutive rays together where they
+        agree in direction signs (a camera's rays in raster order, their shadow rays),
+        each other ray alone; the same hits up to ties between triangles at equal t.
+        False: every ray alone. local_size: work-items per work-group (default 64; a
+        work-item traces one packet or one ray)."""
         dev, bufs = self._device_buffers(device)
         ks = []
         t, prim, u, v, steps = trace_wide(dev, bufs, self.tri_scale, self.n_nodes, self.width,
                                           self.depth, origins, directions, tmin, tmax, want_uv=uv,
                                           count_steps=return_steps, local=local_size,
-                                          kernel_seconds=ks)
+                                          kernel_seconds=ks, packets=packets)
         self.last_kernel_seconds = ks[0] if ks else 0.0
         return Hits(t, prim, u, v, steps)
 
     def occluded(self, origins, directions, tmin=0.0, tmax=np.inf, *, device=None,
-                 local_size=LOCAL_SIZE) -> np.ndarray:
-        """True where any triangle is hit with tmin <= t < tmax (stops at the first)."""
+                 packets=True, local_size=LOCAL_SIZE) -> np.ndarray:
+        """True where any triangle is hit with tmin <= t < tmax (stops at the first);
+        packets and local_size as intersect's."""
         dev, bufs = self._device_buffers(device)
         ks = []
         _, hit, _, _, _ = trace_wide(dev, bufs, self.tri_scale, self.n_nodes, self.width,
                                      self.depth, origins, directions, tmin, tmax, any_hit=True,
-                                     local=local_size, kernel_seconds=ks)
+                                     local=local_size, kernel_seconds=ks, packets=packets)
         self.last_kernel_seconds = ks[0] if ks else 0.0
         return hit.astype(bool)
 
@@ -385,7 +392,10 @@ def stack_size(width: int, depth: int) -> int:
 
 def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int, origins,
                directions, tmin, tmax, any_hit=False, want_uv=True, count_steps=False,
-               local=LOCAL_SIZE, kernel_seconds=None):
+               local=LOCAL_SIZE, kernel_seconds=None, packets=True):
+    """Traces the rays through a wide tree: packets of 8 consecutive rays
+    (kernels/traverse_packet.cl; rays of a packet that disagree in direction go alone)
+    or, packets=False, one ray per work-item (kernels/traverse_wide.cl)."""
     nodes_buf, tri8_buf, prims_buf = bufs
     o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax,
                                                           finite=False)
@@ -395,10 +405,13 @@ def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int
     if n == 0 or n_nodes == 0:
         raise_bad_rays(o, d)
         return miss_results(n, any_hit, count_steps)
-    k = dev.kernels("traverse_wide.cl", **defines)["trace_wide"]
+    if packets:
+        k, items = dev.kernels("traverse_packet.cl", **defines)["trace_packet"], (n + 7) // 8
+    else:
+        k, items = dev.kernels("traverse_wide.cl", **defines)["trace_wide"], n
     ob, db, tmin_b, tmax_b = ray_buffers(dev, o, d, tmin_a, tmax_a)
     out = result_buffers(dev, n, count_steps)
-    ev = dev.run(k, n, nodes_buf, n_nodes, tri8_buf, float(tri_scale), prims_buf, ob, db, n,
+    ev = dev.run(k, items, nodes_buf, n_nodes, tri8_buf, float(tri_scale), prims_buf, ob, db, n,
                  tmin_b, tmax_b, float(tmin_s), float(tmax_s), *out[1], local=local)
     results = read_results(dev, out, n, "wide traversal", o, d)
     if kernel_seconds is not None:

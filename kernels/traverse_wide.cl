@@ -1,78 +1,12 @@
 /* Wide BVH traversal (WIDTH = 4 or 8), one ray per work-item: closest hit, or any hit
- * with ANY_HIT. One node visit tests all WIDTH child boxes with floatW operations (PoCL
- * runs this divergent loop scalar per work-item but compiles vector types to SIMD).
- * Closest hit visits children near to far: leaf children are intersected at once,
- * nearest first; inner children go on the stack farthest first, the nearest is next.
- * Ray setup is ray.h's (shared with traverse.cl), the slab test has box_hit's
- * semantics, and leaves run leaf8.h's leaf_hit (tri_hit's watertight arithmetic on 8
- * triangles at once) as in the binary traversal, so hits are the binary traversal's up
- * to ties between triangles at equal t in different leaves.
- * Options: WANT_UV, COUNT_STEPS, STACK_SIZE (>= (WIDTH-1) * (depth+1) + 1). Results:
- * ray.h's store_result, as the binary traversal's.
- *
- * Speed: PoCL 3.0 emits OpenCL builtins (select, min, fmax, vload8, isless, popcount...)
- * as out-of-line calls here, so the hot loop uses only operators: vector ?: compiles to
- * a blend, comparisons to masks, and nodes are read through floatW pointers. */
+ * with ANY_HIT: wide_walk.h's walk from the root. Ray setup is ray.h's (shared with
+ * traverse.cl). Options: WANT_UV, COUNT_STEPS, STACK_SIZE (wide_walk.h). Results:
+ * ray.h's store_result, as the binary traversal's. */
 #pragma OPENCL FP_CONTRACT OFF  /* watertightness: no fused multiply-adds */
 #include "bvh.h"
 #include "ray.h"
 #include "leaf8.h"
-
-#ifndef WIDTH
-#define WIDTH 8
-#endif
-#ifndef STACK_SIZE
-#define STACK_SIZE 64
-#endif
-
-#if WIDTH == 8
-typedef float8 floatW;
-typedef uint8 uintW;
-typedef int8 intW;
-#define as_uintW as_uint8
-#define LANES ((uint8)(0, 1, 2, 3, 4, 5, 6, 7))
-#elif WIDTH == 4
-typedef float4 floatW;
-typedef uint4 uintW;
-typedef int4 intW;
-#define as_uintW as_uint4
-#define LANES ((uint4)(0, 1, 2, 3))
-#else
-#error "WIDTH must be 4 or 8"
-#endif
-#define LANE_MASK ((uint)(WIDTH - 1))
-#define KEY_NONE 0xFFFFFFFFu
-#if WIDTH == 8
-#define HREDUCE(name, OP) inline uint name(uint8 v) { uint4 a = OP(v.lo, v.hi); \
-    uint2 b = OP(a.lo, a.hi); return OP(b.x, b.y); }
-#else
-#define HREDUCE(name, OP) inline uint name(uint4 v) { uint2 b = OP(v.lo, v.hi); \
-    return OP(b.x, b.y); }
-#endif
-HREDUCE(hmin, OP_MIN)
-HREDUCE(hmax, OP_MAX)
-
-#if WIDTH == 8
-#define MASKW(m) MASK8(m)
-#else
-#define MASKW(m) MASK4(m)
-#endif
-
-/* Order-preserving float -> uint with the low bits replaced by the lane: one uint min
- * or max then sorts children by distance. Dropping those bits only lowers the distance
- * (conservative when it is later compared against the closest hit). */
-inline uintW dist_keys(floatW t)
-{
-    uintW u = as_uintW(t);
-    uintW ord = u ^ (((uintW)(0) - (u >> 31)) | (uintW)(0x80000000u));  /* neg: ~u */
-    return (ord & (uintW)(~LANE_MASK)) | LANES;
-}
-
-inline float key_dist(uint k)
-{
-    k &= ~LANE_MASK;
-    return as_float((k & 0x80000000u) ? (k & 0x7FFFFFFFu) : ~k);
-}
+#include "wide_walk.h"
 
 kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const float8 *tri8,
                        float tri_scale, global const uint *prim_ids, global const float *origins,
@@ -90,111 +24,11 @@ kernel void trace_wide(global const floatW *wnodes, uint n_nodes, global const f
     int best_k = -1;
     float bu = 0.0f, bv = 0.0f;
     uint steps_nodes = 0, steps_tris = 0;
-    uint stack_node[STACK_SIZE];
-    float stack_t[STACK_SIZE];
-    uint sp = 0;
     bool overflow = false;
-    /* a node is 8 vectors: lo_x lo_y lo_z hi_x hi_y hi_z child count; the near plane of
-     * an axis is lo or, for a negative direction component, hi */
-    uint nx = ray.neg.x ? 3 : 0, fx = 3 - nx;
-    uint ny = ray.neg.y ? 4 : 1, fy = 5 - ny;
-    uint nz = ray.neg.z ? 5 : 2, fz = 7 - nz;
-    floatW ox = (floatW)(ray.org.x), oy = (floatW)(ray.org.y), oz = (floatW)(ray.org.z);
-    floatW ix = (floatW)(ray.inv.x), iy = (floatW)(ray.inv.y), iz = (floatW)(ray.inv.z);
-    floatW vtmin = (floatW)(tmin);
-    bool zero_dir = ray_dir_zero(d);
     bool bad_ray = ray_not_finite(o, d);
-    bool active = !zero_dir && !bad_ray && n_nodes > 0;
-    uint node = 0;
-    while (active) {
-        steps_nodes++;
-        global const floatW *p = wnodes + (size_t)node * 8;
-        global const uint *pc = (global const uint *)(p + 6);
-        /* Robust slab test as ray.h's box_hit. NaN (0 * inf: origin on a plane of a
-         * zero-direction axis) fails every comparison, so each OP_MAX / OP_MIN below
-         * keeps its non-NaN right operand: NaN near distances count as -inf, far ones
-         * as +inf, exactly box_hit's mapping. */
-        floatW tn = OP_MAX((p[nx] - ox) * ix, vtmin);
-        tn = OP_MAX((p[ny] - oy) * iy, tn);
-        tn = OP_MAX((p[nz] - oz) * iz, tn);
-        floatW tf = OP_MIN((p[fx] - ox) * ix, (floatW)(INFINITY));
-        tf = OP_MIN((p[fy] - oy) * iy, tf);
-        tf = OP_MIN((p[fz] - oz) * iz, tf);
-        tf = OP_MIN(tf * ROBUST_FAR, (floatW)(best));
-        /* through uint pointers: child and count as floats would be denormals, which a
-         * flush-to-zero device may zero */
-        uintW child = ((global const uintW *)(p + 6))[0];
-        uintW count = ((global const uintW *)(p + 6))[1];
-        intW hit = (tn <= tf) & (child != (uintW)(INVALID_INDEX));
-        intW is_leaf = count != (uintW)(0);
-        uint hit_bits = MASKW(hit);
-        uint leaf_bits = hit_bits & MASKW(is_leaf);
-        uint inner_bits = hit_bits & ~leaf_bits;
-#ifdef ANY_HIT
-        /* any hit: order does not matter, stop at the first triangle hit */
-        for (uint j = 0; leaf_bits && j < WIDTH; ++j) {
-            if (!(leaf_bits & (1u << j))) continue;
-            leaf_bits &= ~(1u << j);
-            float bu_, bv_;
-            leaf_hit(tri8, pc[j], pc[WIDTH + j], &ray, tmin, &best, &best_k, &bu_, &bv_,
-                     &steps_tris);
-            if (best_k >= 0) break;
-        }
-        if (best_k >= 0) break;
-        uint nxt = INVALID_INDEX;
-        for (uint j = 0; inner_bits && j < WIDTH; ++j) {
-            if (!(inner_bits & (1u << j))) continue;
-            inner_bits &= ~(1u << j);
-            if (nxt == INVALID_INDEX) { nxt = pc[j]; continue; }
-            if (sp == STACK_SIZE) { overflow = true; active = false; break; }
-            stack_node[sp] = pc[j];
-            stack_t[sp] = -INFINITY;
-            sp++;
-        }
-        if (!active) break;
-        if (nxt != INVALID_INDEX) { node = nxt; continue; }
-#else
-        uintW keys = dist_keys(tn);
-        if (leaf_bits) {
-            /* leaves nearest first; stop once the next one starts beyond the best hit */
-            uintW lk = (hit & is_leaf) ? keys : (uintW)(KEY_NONE);
-            for (;;) {
-                uint key = hmin(lk);
-                if (key == KEY_NONE || key_dist(key) > best) break;
-                uint j = key & LANE_MASK;
-                lk = LANES == (uintW)(j) ? (uintW)(KEY_NONE) : lk;
-                leaf_hit(tri8, pc[j], pc[WIDTH + j], &ray, tmin, &best, &best_k, &bu, &bv,
-                         &steps_tris);
-            }
-        }
-        if (inner_bits) {
-            /* inner children still no farther than the best hit */
-            intW in = hit & ~is_leaf & (tn <= (floatW)(best));
-            uint in_bits = MASKW(in);
-            if (in_bits) {
-                uint n_in = bit_count8(in_bits);
-                uintW in_keys = in ? keys : (uintW)(0);
-                uint near_key = hmin(in ? keys : (uintW)(KEY_NONE));
-                if (sp + n_in - 1 > STACK_SIZE) { overflow = true; break; }
-                for (uint c = 1; c < n_in; ++c) {      /* push the others, farthest first */
-                    uint key = hmax(in_keys);
-                    uint j = key & LANE_MASK;
-                    in_keys = LANES == (uintW)(j) ? (uintW)(0) : in_keys;
-                    stack_node[sp] = pc[j];
-                    stack_t[sp] = key_dist(key);
-                    sp++;
-                }
-                node = pc[near_key & LANE_MASK];
-                continue;
-            }
-        }
-#endif
-        active = false;                  /* pop the nearest box still worth entering */
-        while (sp > 0) {
-            sp--;
-            if (stack_t[sp] <= best) { node = stack_node[sp]; active = true; break; }
-        }
-    }
+    if (!ray_dir_zero(d) && !bad_ray && n_nodes > 0)
+        wide_walk(wnodes, tri8, 0, &ray, tmin, &best, &best_k, &bu, &bv, &steps_nodes,
+                  &steps_tris, &overflow);
     best = final_t((global const float *)tri8, tri_scale, best_k, best, origins, directions, i,
                    tmin_arr, tmax_arr, tmin_s, tmax_s);
     store_result(out, out_steps, i, n_rays, best_k, best, prim_ids, overflow, bad_ray, bu, bv,

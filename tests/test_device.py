@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 import bvhcl
-from bvhcl import scenes
+from bvhcl import rays, scenes
+from bvhcl.reference import brute_force, compare_hits
 
 from helpers import handoff_paths
 
@@ -44,6 +45,11 @@ def test_basic_device_builds_and_traces():
     from helpers import check_build
     mesh = scenes.icosphere(2)
     check_build(bvhcl.build(mesh, method="midpoint", device="basic"), mesh, n_random=500, camera=16)
+    wide = bvhcl.build(mesh, device="basic").collapse(8)
+    o, d = rays.camera_rays(mesh, 24, 24)
+    a, b = wide.intersect(o, d), wide.intersect(o, d, packets=False)   # packets, single rays
+    assert (a.prim == b.prim).all() and np.array_equal(a.t, b.t)
+    assert compare_hits(a, brute_force(mesh, o, d))["mismatches"] == 0
 
 
 @pytest.mark.parametrize("method", ["ploc", "lbvh", "lbvh+treelets", "binned_sah"])

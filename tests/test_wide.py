@@ -75,9 +75,11 @@ def check_wide(wb, bvh, mesh, n_random=2000, camera=32, inward=False):
     ro, rd = make(mesh, n_random, seed=2)
     for oo, dd in ((o, d), (ro, rd)):
         check_rays(wb, mesh, oo, dd, ref=ref, brute=brute)       # Embree / brute force
-        cmp = compare_hits(wb.intersect(oo, dd), bvh.intersect(oo, dd))
-        assert cmp["mismatches"] == 0, cmp                       # the binary tree's hits
-        assert (wb.occluded(oo, dd) == bvh.occluded(oo, dd)).all()
+        binary = bvh.intersect(oo, dd)
+        for packets in (True, False):                            # the binary tree's hits
+            cmp = compare_hits(wb.intersect(oo, dd, packets=packets), binary)
+            assert cmp["mismatches"] == 0, (packets, cmp)
+            assert (wb.occluded(oo, dd, packets=packets) == bvh.occluded(oo, dd)).all()
 
 
 @pytest.fixture(scope="module", params=METHODS)
@@ -235,11 +237,13 @@ def test_real_mesh(name):
 
 @pytest.mark.oclgrind
 def test_kernels_under_oclgrind(capfd):
-    """collapse.cl and traverse_wide.cl on a tiny scene in the Oclgrind simulator, which
-    reports out-of-bounds accesses and races on stderr. The collapsed trees must equal
-    PoCL's. Hits are not compared: Oclgrind mis-evaluates some of the vector-mask
-    arithmetic in traverse_wide.cl's leaf test (its hits differ while PoCL's match
-    Embree and brute force), so this test is for memory safety of the traversal."""
+    """collapse.cl, traverse_wide.cl and traverse_packet.cl on a tiny scene in the
+    Oclgrind simulator, which reports out-of-bounds accesses and races on stderr. The
+    collapsed trees must equal PoCL's. Hits are not compared: Oclgrind mis-evaluates
+    some of the vector-mask arithmetic in the leaf tests (its hits differ while PoCL's
+    match Embree and brute force), so this test is for memory safety of the traversals:
+    random rays (packets that go ray by ray) and camera rays (packets, the last one
+    partial)."""
     ocl = [d for d in bvhcl.devices() if "oclgrind" in d.name.lower()]
     if not ocl:
         pytest.skip("Oclgrind platform not installed")
@@ -248,14 +252,18 @@ def test_kernels_under_oclgrind(capfd):
     bvh = bvhcl.build(mesh, method=METHODS[0], device=dev)
     host = bvhcl.build(mesh, method=METHODS[0])
     o, d = rays.random_rays(mesh, 48, seed=1)
+    co, cd = rays.camera_rays(mesh, 7, 6)
     for width in WIDTHS:
         for cm in COLLAPSE:
             wb = bvhcl.wide.collapse(bvh, width, cm, device=dev)
             wb.validate()
             if (host.nodes == bvh.nodes).all():
                 assert (wb.nodes == host.collapse(width, cm).nodes).all()
-            wb.intersect(o, d, device=dev)
-            wb.occluded(o, d, device=dev)
+            for packets in (True, False):
+                wb.intersect(o, d, device=dev, packets=packets)
+                wb.occluded(o, d, device=dev, packets=packets)
+            wb.intersect(co, cd, device=dev)
+            wb.occluded(co, cd, device=dev)
     err = capfd.readouterr().err
     assert "Invalid" not in err and "race" not in err.lower(), err[:2000]
 

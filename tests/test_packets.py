@@ -1,0 +1,200 @@
+"""Packet traversal of wide trees (kernels/traverse_packet.cl, the default of
+WideBVH.intersect / occluded): 8 consecutive rays per work-item. Checked against the
+single-ray traversal (packets=False) ray for ray, and against Embree or brute force, on
+coherent rays (where packets run as packets) and on packets whose rays disagree (where
+they go alone), with tail packets, per-ray limits, bad rays in a packet, rays through
+edges and vertices, and scaled scenes."""
+import numpy as np
+import pytest
+
+import bvhcl
+from bvhcl import rays, scenes
+from bvhcl.reference import EmbreeReference, brute_force, compare_hits
+
+from helpers import check_rays, nested_triangles
+
+WIDTHS = [4, 8]
+
+
+def same_as_single(tree, o, d, tmin=0.0, tmax=np.inf):
+    """Packets against single rays: the same hits up to ties at equal t (compare_hits),
+    bit-identical t, u, v where the triangle is the same; any hit identical."""
+    a = tree.intersect(o, d, tmin, tmax)
+    b = tree.intersect(o, d, tmin, tmax, packets=False)
+    cmp = compare_hits(a, b, rtol=0.0)
+    assert cmp["mismatches"] == 0, cmp
+    same = a.prim == b.prim
+    assert np.array_equal(a.t[same], b.t[same])
+    assert np.array_equal(a.u[same], b.u[same]) and np.array_equal(a.v[same], b.v[same])
+    assert (a.prim[~same] >= 0).all() and np.array_equal(a.t[~same], b.t[~same])
+    occ = tree.occluded(o, d, tmin, tmax)
+    assert (occ == tree.occluded(o, d, tmin, tmax, packets=False)).all()
+    return a
+
+
+def slivers():
+    rng = np.random.default_rng(3)
+    a = rng.uniform(-1, 1, (400, 3))
+    tri = np.stack([a, a + [2.0, 0, 0], a + [2.0, 1e-4, 1e-4]], 1)
+    return bvhcl.Mesh.from_triangles(tri)
+
+
+SCENES = {
+    "sphere": lambda: scenes.icosphere(3),
+    "default": scenes.default_scene,
+    "flat_grid": lambda: scenes.grid(24, 24),
+    "identical": lambda: scenes.identical(300),
+    "offset_1e6": lambda: scenes.offset(scenes.icosphere(2), 1e6),
+    "one_triangle": lambda: bvhcl.Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]]),
+    "slivers": slivers,
+    "nested": lambda: nested_triangles(300, 1.01),
+    "huge_1e25": lambda: bvhcl.Mesh(scenes.icosphere(2).vertices.astype(np.float64) * 1e25,
+                                    scenes.icosphere(2).faces),
+}
+
+
+@pytest.mark.parametrize("width", WIDTHS)
+@pytest.mark.parametrize("scene", list(SCENES))
+def test_camera_rays_as_packets(scene, width):
+    """A camera's rays (37 x 29: rows that do not end on a packet boundary, and a last
+    partial packet) and their shadow rays: packets give the single-ray traversal's hits
+    and Embree's (brute force for small scenes)."""
+    mesh = SCENES[scene]()
+    bvh = bvhcl.build(mesh)
+    tree = bvh.collapse(width)
+    o, d = rays.camera_rays(mesh, 37, 29)
+    hits = same_as_single(tree, o, d)
+    brute = mesh.n_faces <= 2000
+    ref = None if brute else EmbreeReference(mesh)
+    check_rays(tree, mesh, o, d, ref=ref, brute=brute)
+    if (hits.prim >= 0).any():
+        so, sd, tmin, tmax = rays.shadow_rays(mesh, hits.t, o, d)
+        same_as_single(tree, so, sd, tmin, tmax)
+        check_rays(tree, mesh, so, sd, ref=ref, tmin=tmin, tmax=tmax, brute=brute)
+
+
+@pytest.mark.parametrize("width", WIDTHS)
+def test_packets_run_as_packets_on_camera_rays(width):
+    """Camera rays run as packets (the node visits counted per ray are the packet's,
+    so they differ from the single-ray walk's) and random ones alone (the same counts
+    as the single-ray walk)."""
+    mesh = scenes.icosphere(4)
+    tree = bvhcl.build(mesh).collapse(width)
+    o, d = rays.camera_rays(mesh, 64, 64)
+    a = tree.intersect(o, d, return_steps=True)
+    b = tree.intersect(o, d, return_steps=True, packets=False)
+    assert (a.steps[:, 0] != b.steps[:, 0]).any()
+    assert (a.steps[a.prim >= 0, 0] > 0).all()
+    ro, rd = rays.random_rays(mesh, 4000, seed=5)
+    a = tree.intersect(ro, rd, return_steps=True)
+    b = tree.intersect(ro, rd, return_steps=True, packets=False)
+    uniform = np.zeros(len(ro), bool)      # packets whose rays agree in signs and axis
+    sig = np.concatenate([rd < 0, np.abs(rd).argmax(1)[:, None]], 1)
+    for p in range(0, len(ro) - 7, 8):
+        uniform[p:p + 8] = (sig[p:p + 8] == sig[p]).all()
+    assert np.array_equal(a.steps[~uniform], b.steps[~uniform])
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 8, 9, 15, 16, 17, 63])
+def test_partial_packets(n):
+    mesh = scenes.icosphere(3)
+    tree = bvhcl.build(mesh).collapse(8)
+    o, d = rays.camera_rays(mesh, 16, 8)
+    same_as_single(tree, o[:n], d[:n])
+    h = tree.intersect(o[:n], d[:n])
+    want = brute_force(mesh, o[:n], d[:n])
+    assert compare_hits(h, want)["mismatches"] == 0
+
+
+def test_mixed_lanes_in_one_packet():
+    """Packets that hold rays with zero direction (miss), per-ray tmin / tmax (some
+    cut before their hit), a ray of another octant (the packet goes ray by ray) and rays
+    along the axes (infinite inverse components)."""
+    mesh = scenes.icosphere(3)
+    tree = bvhcl.build(mesh).collapse(8)
+    o, d = rays.camera_rays(mesh, 16, 16)
+    o, d = o.copy(), d.copy()
+    d[3] = 0.0                                   # zero direction
+    d[13] = -d[13]                               # another octant in packet 1
+    d[40:48] = [0.0, 0.0, 1.0]                   # along +z ...
+    o[40:48] = [[0.01 * k, 0.02, -3.0] for k in range(8)]
+    d[48:56] = [-1.0, 0.0, 0.0]                  # ... and -x, from outside
+    o[48:56] = [[3.0, 0.01 * k, -0.05] for k in range(8)]
+    ref = brute_force(mesh, o, d)
+    tmax = np.full(len(o), np.inf, np.float32)
+    tmax[64:72] = np.where(np.arange(8) % 2 == 0, 0.5 * ref.t[64:72], np.inf)
+    tmin = np.zeros(len(o), np.float32)
+    tmin[80:88] = np.where(np.arange(8) % 3 == 0, ref.t[80:88] + 1e-3, 0.0)
+    h = same_as_single(tree, o, d, tmin, tmax)
+    assert h.prim[3] == -1 and np.isinf(h.t[3])
+    assert (h.prim[40:56] >= 0).all()
+    want = brute_force(mesh, o, d, tmin, tmax)
+    assert compare_hits(h, want)["mismatches"] == 0
+    assert (h.prim[64:72:2] == -1).all()
+
+
+def test_bad_ray_in_a_packet_is_refused():
+    mesh = scenes.icosphere(2)
+    tree = bvhcl.build(mesh).collapse(8)
+    o, d = rays.camera_rays(mesh, 8, 8)
+    d = d.copy()
+    d[21] = np.nan
+    for query in (tree.intersect, tree.occluded):
+        with pytest.raises(ValueError, match=r"directions: 1 rays have NaN or Inf .*first is ray 21"):
+            query(o, d)
+
+
+@pytest.mark.parametrize("width", WIDTHS)
+def test_rays_through_vertices_and_edges(width):
+    """A closed box of two triangles a face, and a flat grid: orthographic packets
+    aimed exactly at vertices, edge points and face centres, along the axes and
+    diagonally; watertight: every ray hits (no crack between triangles), as single rays
+    and brute force do."""
+    box = bvhcl.Mesh.from_triangles(_box_triangles())
+    g = np.linspace(-1.0, 1.0, 9, dtype=np.float32)          # vertices, edges, centres
+    X, Y = np.meshgrid(g, g)
+    pts = np.stack([X.ravel(), Y.ravel()], 1)
+    for mesh, o, d in (
+            (box, np.c_[pts, np.full(len(pts), -4.0)], np.array([0.0, 0.0, 1.0])),
+            (box, np.c_[pts[:, 0], np.full(len(pts), 4.0), pts[:, 1]], np.array([0.0, -1.0, 0.0])),
+            (box, np.c_[pts, np.full(len(pts), -4.0)] - [2.0, 2.0, 0.0], np.array([0.5, 0.5, 1.0]))):
+        o = o.astype(np.float32)
+        d = np.broadcast_to(d, o.shape).astype(np.float32)
+        tree = bvhcl.build(mesh, leaf_size=1, max_leaf_size=1).collapse(width)
+        h = same_as_single(tree, o, d)
+        assert (h.prim >= 0).all()
+        assert compare_hits(h, brute_force(mesh, o, d))["mismatches"] == 0
+    grid = scenes.grid(8, 8)
+    lo, hi = grid.vertices.min(0), grid.vertices.max(0)
+    gx = np.linspace(lo[0], hi[0], 17, dtype=np.float32)[1:-1]
+    gy = np.linspace(lo[1], hi[1], 17, dtype=np.float32)[1:-1]
+    X, Y = np.meshgrid(gx, gy)
+    o = np.stack([X.ravel(), Y.ravel(), np.ones(X.size)], 1).astype(np.float32)
+    d = np.broadcast_to(np.array([0, 0, -1], np.float32), o.shape)
+    tree = bvhcl.build(grid, leaf_size=1, max_leaf_size=1).collapse(width)
+    h = same_as_single(tree, o, d)
+    assert (h.prim >= 0).all() and np.allclose(h.t, 1.0 - grid.vertices[0, 2])
+
+
+def _box_triangles():
+    c = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    tri = []
+    for a, b, e, f in quads:
+        tri += [(c[a], c[b], c[e]), (c[a], c[e], c[f])]
+    return np.array(tri)
+
+
+def test_real_mesh_packets():
+    from helpers import real_mesh_path
+    path = real_mesh_path("stanford_bunny")
+    if path is None:
+        pytest.skip("stanford_bunny not in the shared meshes")
+    mesh = bvhcl.Mesh.load(path)
+    tree = bvhcl.build(mesh).collapse(8)
+    o, d = rays.camera_rays(mesh, 96, 96)
+    hits = same_as_single(tree, o, d)
+    check_rays(tree, mesh, o, d)
+    so, sd, tmin, tmax = rays.shadow_rays(mesh, hits.t, o, d)
+    same_as_single(tree, so, sd, tmin, tmax)
+
