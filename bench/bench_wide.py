@@ -9,7 +9,9 @@ the wide trees. Writes bench/results/wide.md.
 Rays/s are end to end through the public API (bvh.intersect / .occluded: input checks,
 copies, kernel, read-back; embreex through bvhcl.reference.EmbreeReference), medians
 of --reps runs after a warm-up, interleaved between Embree and the layouts; "kernel"
-columns are the device-profiled trace kernel alone (median of the same runs). Compile time is excluded (warm-up)."""
+columns are the device-profiled trace kernel alone (median of the same runs). Compile
+time is excluded (warm-up). Wide trees trace packets (the default); the BVH8 sah tree is
+also traced ray by ray (packets=False) in the same runs."""
 from __future__ import annotations
 
 import argparse
@@ -31,6 +33,7 @@ from bvhcl.reference import EmbreeReference, compare_hits  # noqa: E402
 MESH_DIR = pathlib.Path(os.environ.get("BVHCL_MESHES", ROOT.parent / "shared" / "meshes"))
 VARIANTS = [("BVH4 greedy", 4, "greedy"), ("BVH4 sah", 4, "sah"),
             ("BVH8 greedy", 8, "greedy"), ("BVH8 sah", 8, "sah")]
+SINGLE = "BVH8 sah single"      # the BVH8 sah tree traced ray by ray (packets=False)
 
 
 def load_scene(name):
@@ -100,13 +103,14 @@ def bench_scene(name, args):
         row = {"scene": name, "tris": mesh.n_faces, "kind": kind, "rays": n}
         query = "occluded" if any_hit else "intersect"
 
-        def tree_fn(t, kernel):
+        def tree_fn(t, kernel, **kw):
             def fn():
-                r = getattr(t, query)(o, d, tmin, tmax)
+                r = getattr(t, query)(o, d, tmin, tmax, **kw)
                 return Timed(r, t.last_kernel_seconds) if kernel else r
             return fn
         fns = [lambda: getattr(ref, query)(o, d, tmin, tmax), tree_fn(bvh, False)]
         fns += [tree_fn(wb, True) for wb, _ in wides.values()]
+        fns += [tree_fn(wides["BVH8 sah"][0], True, packets=False)]
         outs, secs, kern = timed_together(fns, args.reps)
         want = outs[0]
 
@@ -120,11 +124,15 @@ def bench_scene(name, args):
             mism += mismatches(outs[2 + j])
             row[label] = n / secs[2 + j] / 1e6
             row[label + " kernel"] = n / kern[2 + j] / 1e6
+        mism += mismatches(outs[-1])
+        row[SINGLE] = n / secs[-1] / 1e6
+        row[SINGLE + " kernel"] = n / kern[-1] / 1e6
         row["mismatches"] = mism
         rows.append(row)
         print(f"{name:24s} {kind:7s} embree {row['embree']:6.2f}  binary {row['binary']:6.2f}  " +
               "  ".join(f"{lab} {row[lab]:6.2f}" for lab, _, _ in VARIANTS) +
-              f"  (BVH8 sah kernel {row['BVH8 sah kernel']:.2f}) mismatches {mism} "
+              f"  {SINGLE} {row[SINGLE]:6.2f}  (kernels: BVH8 sah {row['BVH8 sah kernel']:.2f}, "
+              f"single {row[SINGLE + ' kernel']:.2f}) mismatches {mism} "
               f"(binary {row['binary mismatches']})", flush=True)
     tree = {"scene": name, "tris": mesh.n_faces, "build_s": build_s,
             "binary_sah": bvh.stats()["sah"]}
@@ -140,19 +148,36 @@ def markdown(rows, trees, args):
            f"Device: {dev.name}. Binary trees: `{args.method}`. Rays/s end to end "
            f"(public API), medians of {args.reps} after a warm-up, interleaved between Embree and every layout; camera {args.camera}², "
            f"random {args.random}, shadow = any-hit rays from the camera hits. Embreex is "
-           "measured in the same run (one thread). Mismatches: rays where a wide tree "
-           "(all four variants summed) or the binary tree disagrees with Embree beyond a "
+           "measured in the same run (one thread). Wide trees trace packets of 8 rays (the "
+           "default); `BVH8 sah single` is the BVH8 sah tree with `packets=False` (one ray "
+           "per work-item), `packets/single` their ratio. Mismatches: rays where a wide "
+           "traversal (all five summed) or the binary tree disagrees with Embree beyond a "
            "tie (compare_hits).", "",
            "| scene | tris | rays | embree | binary | BVH4 greedy | BVH4 sah | BVH8 greedy | "
-           "BVH8 sah | BVH8 sah kernel | BVH8/binary | BVH8/embree | wide mismatches "
-           "(binary) |",
-           "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+           "BVH8 sah | BVH8 sah kernel | BVH8 sah single | packets/single | BVH8/binary | "
+           "BVH8/embree | wide mismatches (binary) |",
+           "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         out.append(f"| {r['scene']} | {r['tris']:,} | {r['kind']} | {r['embree']:.2f} | "
                    f"{r['binary']:.2f} | {r['BVH4 greedy']:.2f} | {r['BVH4 sah']:.2f} | "
                    f"{r['BVH8 greedy']:.2f} | {r['BVH8 sah']:.2f} | {r['BVH8 sah kernel']:.2f} | "
+                   f"{r[SINGLE]:.2f} | {r['BVH8 sah'] / r[SINGLE]:.2f}x | "
                    f"{r['BVH8 sah'] / r['binary']:.2f}x | {r['BVH8 sah'] / r['embree']:.2f}x | "
                    f"{r['mismatches']} ({r['binary mismatches']}) |")
+    out += ["", "Geometric means over the scenes, per ray kind:", "",
+            "| rays | BVH8/binary | BVH8/embree | packets/single | rows BVH8/binary >= 1.5 | "
+            "rows BVH8/embree >= 2 |", "|---|---:|---:|---:|---:|---:|"]
+    for kind in ("camera", "random", "shadow"):
+        rs = [r for r in rows if r["kind"] == kind]
+        if not rs:
+            continue
+        gm = lambda xs: float(np.exp(np.mean(np.log(xs))))  # noqa: E731
+        bb = [r["BVH8 sah"] / r["binary"] for r in rs]
+        be = [r["BVH8 sah"] / r["embree"] for r in rs]
+        ps = [r["BVH8 sah"] / r[SINGLE] for r in rs]
+        out.append(f"| {kind} | {gm(bb):.2f}x | {gm(be):.2f}x | {gm(ps):.2f}x | "
+                   f"{sum(x >= 1.5 for x in bb)} of {len(rs)} | "
+                   f"{sum(x >= 2.0 for x in be)} of {len(rs)} |")
     out += ["", "## Trees: SAH (normalised, C_trav = C_isect = 1), fill rate (children per node), "
             "nodes, depth, collapse seconds (wall)", "",
             "| scene | binary SAH | " + " | ".join(lab for lab, _, _ in VARIANTS) + " |",

@@ -162,10 +162,10 @@ class WideBVH(DeviceSyncedNodes):
                   local_size=LOCAL_SIZE) -> Hits:
         """Closest hit per ray, as BVH.intersect (steps: wide nodes visited, triangles
         tested). packets (default True): trace 8 consecutive rays together where they
-        agree in direction signs (a camera's rays in raster order, their shadow rays),
-        each other ray alone; the same hits up to ties between triangles at equal t.
-        False: every ray alone. local_size: work-items per work-group (default 64; a
-        work-item traces one packet or one ray)."""
+        agree in direction signs and dominant axis (a camera's rays in raster order,
+        their shadow rays; see coherent()), the others one by one; the same hits up to
+        ties between triangles at equal t. False: every ray alone. local_size:
+        work-items per work-group (default 64; a work-item traces a packet or a ray)."""
         dev, bufs = self._device_buffers(device)
         ks = []
         t, prim, u, v, steps = trace_wide(dev, bufs, self.tri_scale, self.n_nodes, self.width,
@@ -390,12 +390,32 @@ def stack_size(width: int, depth: int) -> int:
     raise ValueError(f"wide tree depth {depth} needs a traversal stack of {need} > {STACK_SIZES[-1]}")
 
 
+PACKET = 8                # rays per packet (kernels/traverse_packet.cl)
+PACKET_SAMPLES = 64       # packets that coherent() looks at
+
+
+def coherent(d: np.ndarray) -> bool:
+    """Whether the rays come in packets worth tracing together: at least half of
+    PACKET_SAMPLES packets spread over the query have rays that agree in direction signs
+    and dominant axis, the packet kernel's own test (on others it traces ray by ray at
+    a few % over the single-ray kernel). A camera's rays in raster order: nearly all;
+    random directions: none."""
+    n = len(d) // PACKET
+    if n == 0:
+        return True
+    first = np.linspace(0, n - 1, min(n, PACKET_SAMPLES)).astype(np.int64) * PACKET
+    p = d[first[:, None] + np.arange(PACKET)]                       # (samples, 8, 3)
+    sig = np.concatenate([p < 0, np.abs(p).argmax(2)[..., None] == np.arange(3)], 2)
+    return bool((sig == sig[:, :1]).all((1, 2)).mean() >= 0.5)
+
+
 def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int, origins,
                directions, tmin, tmax, any_hit=False, want_uv=True, count_steps=False,
                local=LOCAL_SIZE, kernel_seconds=None, packets=True):
-    """Traces the rays through a wide tree: packets of 8 consecutive rays
-    (kernels/traverse_packet.cl; rays of a packet that disagree in direction go alone)
-    or, packets=False, one ray per work-item (kernels/traverse_wide.cl)."""
+    """Traces the rays through a wide tree: where packets and the rays look coherent
+    (coherent()), packets of 8 consecutive rays (kernels/traverse_packet.cl; the rays of
+    a packet that disagree in direction go alone), else one ray per work-item
+    (kernels/traverse_wide.cl)."""
     nodes_buf, tri8_buf, prims_buf = bufs
     o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax,
                                                           finite=False)
@@ -405,8 +425,9 @@ def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int
     if n == 0 or n_nodes == 0:
         raise_bad_rays(o, d)
         return miss_results(n, any_hit, count_steps)
-    if packets:
-        k, items = dev.kernels("traverse_packet.cl", **defines)["trace_packet"], (n + 7) // 8
+    if packets and coherent(d):
+        k = dev.kernels("traverse_packet.cl", **defines)["trace_packet"]
+        items = (n + PACKET - 1) // PACKET
     else:
         k, items = dev.kernels("traverse_wide.cl", **defines)["trace_wide"], n
     ob, db, tmin_b, tmax_b = ray_buffers(dev, o, d, tmin_a, tmax_a)

@@ -1,5 +1,6 @@
 """Packet traversal of wide trees (kernels/traverse_packet.cl, the default of
-WideBVH.intersect / occluded): 8 consecutive rays per work-item. Checked against the
+WideBVH.intersect / occluded for rays that wide.coherent() finds coherent): 8
+consecutive rays per work-item. Checked against the
 single-ray traversal (packets=False) ray for ray, and against Embree or brute force, on
 coherent rays (where packets run as packets) and on packets whose rays disagree (where
 they go alone), with tail packets, per-ray limits, bad rays in a packet, rays through
@@ -54,6 +55,17 @@ SCENES = {
 
 
 @pytest.mark.parametrize("width", WIDTHS)
+@pytest.mark.parametrize("scene", ["sphere", "flat_grid", "identical", "offset_1e6", "huge_1e25"])
+def test_incoherent_rays_in_the_packet_kernel(scene, width, always_packets):
+    mesh = SCENES[scene]()
+    tree = bvhcl.build(mesh).collapse(width)
+    make = rays.inward_rays if scene.startswith("offset") else rays.random_rays
+    o, d = make(mesh, 1500, seed=4)
+    hits = same_as_single(tree, o, d)
+    assert compare_hits(hits, brute_force(mesh, o, d))["mismatches"] == 0
+
+
+@pytest.mark.parametrize("width", WIDTHS)
 @pytest.mark.parametrize("scene", list(SCENES))
 def test_camera_rays_as_packets(scene, width):
     """A camera's rays (37 x 29: rows that do not end on a packet boundary, and a last
@@ -73,11 +85,29 @@ def test_camera_rays_as_packets(scene, width):
         check_rays(tree, mesh, so, sd, ref=ref, tmin=tmin, tmax=tmax, brute=brute)
 
 
+@pytest.fixture
+def always_packets(monkeypatch):
+    """The packet kernel for every query, incoherent rays too (whose packets then go
+    ray by ray inside it)."""
+    monkeypatch.setattr(bvhcl.wide, "coherent", lambda d: True)
+
+
+def test_coherent_rays_are_told_apart():
+    mesh = scenes.icosphere(3)
+    assert bvhcl.wide.coherent(rays.camera_rays(mesh, 64, 64)[1])
+    assert not bvhcl.wide.coherent(rays.random_rays(mesh, 4096, seed=1)[1])
+    assert bvhcl.wide.coherent(rays.random_rays(mesh, 7, seed=1)[1])     # one packet
+    d = np.tile([[1.0, 2.0, -3.0]], (800, 1))
+    assert bvhcl.wide.coherent(d)
+    d[::8, 0] = -1.0                               # every packet has one ray apart
+    assert not bvhcl.wide.coherent(d)
+
+
 @pytest.mark.parametrize("width", WIDTHS)
-def test_packets_run_as_packets_on_camera_rays(width):
+def test_packets_run_as_packets_on_camera_rays(width, always_packets):
     """Camera rays run as packets (the node visits counted per ray are the packet's,
-    so they differ from the single-ray walk's) and random ones alone (the same counts
-    as the single-ray walk)."""
+    so they differ from the single-ray walk's); random ones, forced into the packet
+    kernel, go ray by ray (the same counts as the single-ray walk)."""
     mesh = scenes.icosphere(4)
     tree = bvhcl.build(mesh).collapse(width)
     o, d = rays.camera_rays(mesh, 64, 64)
@@ -86,6 +116,7 @@ def test_packets_run_as_packets_on_camera_rays(width):
     assert (a.steps[:, 0] != b.steps[:, 0]).any()
     assert (a.steps[a.prim >= 0, 0] > 0).all()
     ro, rd = rays.random_rays(mesh, 4000, seed=5)
+    a = same_as_single(tree, ro, rd)
     a = tree.intersect(ro, rd, return_steps=True)
     b = tree.intersect(ro, rd, return_steps=True, packets=False)
     uniform = np.zeros(len(ro), bool)      # packets whose rays agree in signs and axis
@@ -96,7 +127,7 @@ def test_packets_run_as_packets_on_camera_rays(width):
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 7, 8, 9, 15, 16, 17, 63])
-def test_partial_packets(n):
+def test_partial_packets(n, always_packets):
     mesh = scenes.icosphere(3)
     tree = bvhcl.build(mesh).collapse(8)
     o, d = rays.camera_rays(mesh, 16, 8)
@@ -106,7 +137,7 @@ def test_partial_packets(n):
     assert compare_hits(h, want)["mismatches"] == 0
 
 
-def test_mixed_lanes_in_one_packet():
+def test_mixed_lanes_in_one_packet(always_packets):
     """Packets that hold rays with zero direction (miss), per-ray tmin / tmax (some
     cut before their hit), a ray of another octant (the packet goes ray by ray) and rays
     along the axes (infinite inverse components)."""
@@ -133,7 +164,7 @@ def test_mixed_lanes_in_one_packet():
     assert (h.prim[64:72:2] == -1).all()
 
 
-def test_bad_ray_in_a_packet_is_refused():
+def test_bad_ray_in_a_packet_is_refused(always_packets):
     mesh = scenes.icosphere(2)
     tree = bvhcl.build(mesh).collapse(8)
     o, d = rays.camera_rays(mesh, 8, 8)

@@ -236,14 +236,14 @@ def test_real_mesh(name):
 
 
 @pytest.mark.oclgrind
-def test_kernels_under_oclgrind(capfd):
+def test_kernels_under_oclgrind(capfd, monkeypatch):
     """collapse.cl, traverse_wide.cl and traverse_packet.cl on a tiny scene in the
     Oclgrind simulator, which reports out-of-bounds accesses and races on stderr. The
     collapsed trees must equal PoCL's. Hits are not compared: Oclgrind mis-evaluates
     some of the vector-mask arithmetic in the leaf tests (its hits differ while PoCL's
     match Embree and brute force), so this test is for memory safety of the traversals:
-    random rays (packets that go ray by ray) and camera rays (packets, the last one
-    partial)."""
+    random rays (forced into packets, which go ray by ray, and one by one) and camera
+    rays (packets, the last one partial)."""
     ocl = [d for d in bvhcl.devices() if "oclgrind" in d.name.lower()]
     if not ocl:
         pytest.skip("Oclgrind platform not installed")
@@ -260,8 +260,10 @@ def test_kernels_under_oclgrind(capfd):
             if (host.nodes == bvh.nodes).all():
                 assert (wb.nodes == host.collapse(width, cm).nodes).all()
             for packets in (True, False):
+                monkeypatch.setattr(bvhcl.wide, "coherent", lambda d: True)
                 wb.intersect(o, d, device=dev, packets=packets)
                 wb.occluded(o, d, device=dev, packets=packets)
+                monkeypatch.undo()
             wb.intersect(co, cd, device=dev)
             wb.occluded(co, cd, device=dev)
     err = capfd.readouterr().err
