@@ -108,9 +108,12 @@ def bench_scene(name, args):
                 r = getattr(t, query)(o, d, tmin, tmax, **kw)
                 return Timed(r, t.last_kernel_seconds) if kernel else r
             return fn
-        fns = [lambda: getattr(ref, query)(o, d, tmin, tmax), tree_fn(bvh, False)]
+        # the single-ray run between the binary tree and the wide ones: each traversal
+        # then follows one of another tree over the same triangles (a run right after
+        # the same tree finds its nodes in cache: up to 20% faster on random rays)
+        fns = [lambda: getattr(ref, query)(o, d, tmin, tmax), tree_fn(bvh, False),
+               tree_fn(wides["BVH8 sah"][0], True, packets=False)]
         fns += [tree_fn(wb, True) for wb, _ in wides.values()]
-        fns += [tree_fn(wides["BVH8 sah"][0], True, packets=False)]
         outs, secs, kern = timed_together(fns, args.reps)
         want = outs[0]
 
@@ -121,12 +124,12 @@ def bench_scene(name, args):
         row["binary"] = n / secs[1] / 1e6
         mism = 0
         for j, label in enumerate(wides):
-            mism += mismatches(outs[2 + j])
-            row[label] = n / secs[2 + j] / 1e6
-            row[label + " kernel"] = n / kern[2 + j] / 1e6
-        mism += mismatches(outs[-1])
-        row[SINGLE] = n / secs[-1] / 1e6
-        row[SINGLE + " kernel"] = n / kern[-1] / 1e6
+            mism += mismatches(outs[3 + j])
+            row[label] = n / secs[3 + j] / 1e6
+            row[label + " kernel"] = n / kern[3 + j] / 1e6
+        mism += mismatches(outs[2])
+        row[SINGLE] = n / secs[2] / 1e6
+        row[SINGLE + " kernel"] = n / kern[2] / 1e6
         row["mismatches"] = mism
         rows.append(row)
         print(f"{name:24s} {kind:7s} embree {row['embree']:6.2f}  binary {row['binary']:6.2f}  " +
