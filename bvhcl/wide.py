@@ -398,15 +398,15 @@ def coherent(d: np.ndarray) -> bool:
     """Whether the rays come in packets worth tracing together: at least half of
     PACKET_SAMPLES packets spread over the query have rays that agree in direction signs
     and dominant axis, the packet kernel's own test (on others it traces ray by ray at
-    a few % over the single-ray kernel). A camera's rays in raster order: nearly all;
-    random directions: none."""
+    a few % over the single-ray kernel; this test ~25 us). A camera's rays in raster
+    order: nearly all; random directions: none."""
     n = len(d) // PACKET
     if n == 0:
         return True
-    first = np.linspace(0, n - 1, min(n, PACKET_SAMPLES)).astype(np.int64) * PACKET
-    p = d[first[:, None] + np.arange(PACKET)]                       # (samples, 8, 3)
-    sig = np.concatenate([p < 0, np.abs(p).argmax(2)[..., None] == np.arange(3)], 2)
-    return bool((sig == sig[:, :1]).all((1, 2)).mean() >= 0.5)
+    p = d[: n * PACKET].reshape(n, PACKET, 3)[:: max(1, n // PACKET_SAMPLES)][:PACKET_SAMPLES]
+    neg, axis = p < 0, np.abs(p).argmax(2)
+    alike = (neg == neg[:, :1]).all((1, 2)) & (axis == axis[:, :1]).all(1)
+    return bool(alike.mean() >= 0.5)
 
 
 def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int, origins,
