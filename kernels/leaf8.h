@@ -81,7 +81,7 @@ ALWAYS_INLINE bool leaf_hit(global const float8 *tri8, uint first, uint count, c
         int8 flip = det < zero;
         det = flip ? -det : det;
         T = flip ? -T : T;
-        ok &= ~((T < (float8)(tmin) * det) | (T >= (float8)(*best) * det));
+        ok &= (T >= (float8)(tmin) * det) & (T < (float8)(*best) * det);   /* NaN T fails */
         *n_tested += (uint)bit_count8(MASK8(in));
         if (MASK8(ok)) {
             float8 inv_det = (float8)(1.0f) / det;

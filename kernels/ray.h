@@ -138,7 +138,9 @@ ALWAYS_INLINE bool tri_hit(global const float *tri8, uint k, const Ray *r, float
     if (!(det >= FLT_MIN || det <= -FLT_MIN)) return false;
     float T = U * (r->sz * Az) + V * (r->sz * Bz) + W * (r->sz * Cz);
     if (det < 0.0f) { det = -det; T = -T; }
-    if (T < tmin * det || T >= tmax * det) return false;
+    /* written so that a NaN T (a tiny direction: sz * Az overflows to +-inf on both
+     * sides of the origin) fails too */
+    if (!(T >= tmin * det && T < tmax * det)) return false;
     float inv_det = 1.0f / det;
     float sgn = (U + V + W) < 0.0f ? -1.0f : 1.0f;
     *t_out = T * inv_det;

@@ -139,13 +139,13 @@ ALWAYS_INLINE void leaf_packet(global const float8 *tri8, uint first, uint count
             float8 V = Ax * Cy - Ay * Cx;
             float8 W = Bx * Ay - By * Ax;
             int8 in = mask;
-            s->n_tris -= in;
 #ifdef HAVE_FP64
             int8 edge = in & ((U == zero) | (V == zero) | (W == zero));
             edge_bits[k - k0] = MASK8(edge);
             any_edge |= edge_bits[k - k0];
             in &= ~edge;
 #endif
+            s->n_tris -= in;         /* edge lanes count in tri_hit's loop below */
             int8 ok = in & ~(((U < zero) | (V < zero) | (W < zero)) &
                              ((U > zero) | (V > zero) | (W > zero)));
             float8 det = U + V + W;
@@ -154,11 +154,13 @@ ALWAYS_INLINE void leaf_packet(global const float8 *tri8, uint first, uint count
             int8 flip = det < zero;
             det = flip ? -det : det;
             T = flip ? -T : T;
-            ok &= ~((T < s->tmin * det) | (T >= block_best * det));
+            ok &= (T >= s->tmin * det) & (T < block_best * det);          /* NaN T fails */
             if (!MASK8(ok)) continue;
             float8 inv_det = (float8)(1.0f) / det;
             float8 t = T * inv_det;
-            int8 take = ok & (t < m);
+            /* the first accepted, then only nearer ones: leaf_hit's nearest, lowest
+             * index on ties, a t that rounds to inf included */
+            int8 take = ok & ((t < m) | (mk < (int8)(0)));
             float8 sgn = (U + V + W) < zero ? (float8)(-1.0f) : (float8)(1.0f);
             m = take ? t : m;
             mk = take ? (int8)((int)k) : mk;

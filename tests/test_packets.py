@@ -17,17 +17,21 @@ from helpers import check_rays, nested_triangles
 WIDTHS = [4, 8]
 
 
-def same_as_single(tree, o, d, tmin=0.0, tmax=np.inf):
-    """Packets against single rays: the same hits up to ties at equal t (compare_hits),
-    bit-identical t, u, v where the triangle is the same; any hit identical."""
+def same_as_single(tree, o, d, tmin=0.0, tmax=np.inf, exact=False):
+    """Packets against single rays: the same hits up to ties at equal t (compare_hits;
+    a tie's reported t is its triangle's refined t, so tied triangles may differ in the
+    last digits), bit-identical t, u, v where the triangle is the same; any hit
+    identical. exact: the same triangle for every ray (ties within a leaf and between
+    leaves met in the same order)."""
     a = tree.intersect(o, d, tmin, tmax)
     b = tree.intersect(o, d, tmin, tmax, packets=False)
-    cmp = compare_hits(a, b, rtol=0.0)
+    cmp = compare_hits(a, b, rtol=1e-6)
     assert cmp["mismatches"] == 0, cmp
     same = a.prim == b.prim
+    assert same.all() or not exact, np.flatnonzero(~same)[:10]
     assert np.array_equal(a.t[same], b.t[same])
     assert np.array_equal(a.u[same], b.u[same]) and np.array_equal(a.v[same], b.v[same])
-    assert (a.prim[~same] >= 0).all() and np.array_equal(a.t[~same], b.t[~same])
+    assert (a.prim[~same] >= 0).all()
     occ = tree.occluded(o, d, tmin, tmax)
     assert (occ == tree.occluded(o, d, tmin, tmax, packets=False)).all()
     return a
@@ -75,7 +79,7 @@ def test_camera_rays_as_packets(scene, width):
     bvh = bvhcl.build(mesh)
     tree = bvh.collapse(width)
     o, d = rays.camera_rays(mesh, 37, 29)
-    hits = same_as_single(tree, o, d)
+    hits = same_as_single(tree, o, d, exact=scene == "identical")
     brute = mesh.n_faces <= 2000
     ref = None if brute else EmbreeReference(mesh)
     check_rays(tree, mesh, o, d, ref=ref, brute=brute)
@@ -162,6 +166,62 @@ def test_mixed_lanes_in_one_packet(always_packets):
     want = brute_force(mesh, o, d, tmin, tmax)
     assert compare_hits(h, want)["mismatches"] == 0
     assert (h.prim[64:72:2] == -1).all()
+
+
+@pytest.mark.parametrize("width", WIDTHS)
+def test_per_ray_limits_in_packets(width, always_packets):
+    """Per-ray tmin / tmax that differ lane by lane inside packets that run as packets
+    (their rays agree in direction and all hit)."""
+    mesh = scenes.icosphere(3)
+    tree = bvhcl.build(mesh).collapse(width)
+    o, d = rays.camera_rays(mesh, 32, 32)
+    ref = brute_force(mesh, o, d)
+    sig = np.concatenate([d < 0, np.abs(d).argmax(1)[:, None]], 1).reshape(-1, 8, 4)
+    whole = (sig == sig[:, :1]).all((1, 2)) & (ref.prim.reshape(-1, 8) >= 0).all(1)
+    assert whole.sum() >= 10
+    in_whole = np.repeat(whole, 8)
+    lane = np.tile(np.arange(8), len(o) // 8)
+    tmin = np.where(in_whole & (lane % 2 == 0), 1.5 * ref.t, 0.0).astype(np.float32)
+    tmax = np.where(in_whole & (lane % 3 == 1), 0.5 * ref.t, np.inf).astype(np.float32)
+    for lo, hi in ((tmin, np.inf), (0.0, tmax), (tmin, tmax)):
+        h = same_as_single(tree, o, d, lo, hi)
+        want = brute_force(mesh, o, d, lo, hi)
+        assert compare_hits(h, want)["mismatches"] == 0
+        assert (tree.occluded(o, d, lo, hi) == (want.prim >= 0)).all()
+
+
+@pytest.mark.parametrize("case", ["t_overflows", "tiny_direction"])
+def test_extreme_rays_agree_in_every_traversal(case, always_packets):
+    """A hit whose t rounds to inf (a triangle ~1e8 units away along a direction of
+    2^-100) is a hit in every traversal (the packet kernel once dropped it), and a
+    direction so small that the watertight test's T is inf - inf = NaN is a miss in
+    every traversal (NaN once passed the t range test: leaf_hit then named a triangle
+    past the leaf, prim_ids read out of bounds)."""
+    if case == "t_overflows":
+        z = float(np.finfo(np.float32).max / np.float32(2.0 ** 100))
+        mesh = bvhcl.Mesh.from_triangles(np.array([[[0, 0, z], [1, 0, z], [0, 1, z]]]))
+        xy = np.random.default_rng(0).uniform(0.05, 0.45, (200, 2))
+        o = np.c_[xy, np.zeros(len(xy))].astype(np.float32)
+        d = np.tile(np.array([[0, 0, 2.0 ** -100]], np.float32), (len(o), 1))
+    else:
+        tri = [[[0, 0, -1e4], [1, 0, 1e4], [0, 1, 1e4]]]
+        tri += [[[5 + k, 5, 0], [6 + k, 5, 0], [5 + k, 6, 0]] for k in range(5)]
+        mesh = bvhcl.Mesh.from_triangles(np.array(tri, np.float64))
+        o = np.tile(np.array([[0.3, 0.3, 0.0]], np.float32), (24, 1))
+        o[:, 0] += np.arange(24, dtype=np.float32) * 0.01
+        d = np.tile(np.array([[0, 0, 1e-35]], np.float32), (len(o), 1))
+    bvh = bvhcl.build(mesh)
+    answers = [bvh.intersect(o, d)]
+    for width in WIDTHS:
+        answers += [bvh.collapse(width).intersect(o, d, packets=p) for p in (True, False)]
+    for h in answers:
+        assert ((h.prim == -1) | ((h.prim >= 0) & (h.prim < mesh.n_faces))).all()
+        assert (h.prim == answers[0].prim).all()
+    hit = (answers[0].prim >= 0).mean()       # some T overflow to inf: misses, alike
+    assert hit > 0.8 if case == "t_overflows" else hit == 0
+    for width in WIDTHS:
+        wide = bvh.collapse(width)
+        assert (wide.occluded(o, d) == (answers[0].prim >= 0)).all()
 
 
 def test_bad_ray_in_a_packet_is_refused(always_packets):
