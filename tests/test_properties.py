@@ -59,3 +59,41 @@ def check(method, mesh, o, d):
 @given(st.one_of(scenes_and_rays(grid), scenes_and_rays(anyf)))
 def test_random_meshes(method, data):
     check(method, *data)
+
+
+@st.composite
+def packet_rays(draw, coord):
+    """scenes_and_rays with rays a packet runs as one: every direction in one octant,
+    and half the time all parallel (one dominant axis too)."""
+    mesh, o, d = draw(scenes_and_rays(coord))
+    sign = np.array(draw(st.tuples(*[st.sampled_from([-1.0, 1.0])] * 3)), np.float32)
+    d = np.abs(d) * sign
+    if draw(st.booleans()):
+        d[:] = d[0]
+    return mesh, o, d
+
+
+@pytest.mark.parametrize("method", ["binned_sah", "ploc"])
+@SETTINGS
+@given(st.one_of(packet_rays(grid), packet_rays(anyf)))
+def test_random_meshes_in_packets(method, data):
+    """The packet traversal (forced on every query) against float64 brute force and
+    the single-ray traversal, both widths."""
+    from bvhcl.reference import compare_hits
+    mesh, o, d = data
+    bvh = bvhcl.build(mesh, method=method, leaf_size=2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        want = brute_force(mesh, o, d)
+    coherent = bvhcl.wide.coherent
+    bvhcl.wide.coherent = lambda d: True
+    try:
+        for width in (4, 8):
+            tree = bvh.collapse(width)
+            hits = tree.intersect(o, d)
+            wrong = stress.wrong_rays(mesh, o, d, 0.0, np.inf, hits, want)
+            assert not wrong.any(), (width, np.flatnonzero(wrong), hits, want)
+            single = tree.intersect(o, d, packets=False)
+            assert compare_hits(hits, single, rtol=1e-6)["mismatches"] == 0, width
+            assert (tree.occluded(o, d) == tree.occluded(o, d, packets=False)).all(), width
+    finally:
+        bvhcl.wide.coherent = coherent
