@@ -206,7 +206,7 @@ def main(argv=None):
         args.method = "binned_sah" if "binned_sah" in bvhcl.methods() else bvhcl.methods()[0]
     args.camera = 256 if args.quick else 512
     args.random = 65536 if args.quick else 262144
-    args.reps = args.reps or (3 if args.quick else 5)
+    args.reps = args.reps or (3 if args.quick else 9)    # single rows move ~20% at 5 here
     if args.scenes:
         names = args.scenes.split(",")
     elif args.quick:
