@@ -37,6 +37,28 @@ inline uint bit_count8(uint b)
     return (b + (b >> 4)) & 0x0Fu;
 }
 
+/* index of the lowest set bit of a nonzero 8-bit mask */
+inline uint lowest_bit8(uint b)
+{
+    return bit_count8((b & (0u - b)) - 1u);
+}
+
+/* the least / greatest of 8 floats, by operators (fmin and friends are out-of-line calls
+ * on PoCL) */
+inline float hmin8(float8 v)
+{
+    float4 a = OP_MIN(v.lo, v.hi);
+    float2 b = OP_MIN(a.lo, a.hi);
+    return OP_MIN(b.x, b.y);
+}
+
+inline float hmax8(float8 v)
+{
+    float4 a = OP_MAX(v.lo, v.hi);
+    float2 b = OP_MAX(a.lo, a.hi);
+    return OP_MAX(b.x, b.y);
+}
+
 /* Watertight test of one leaf's triangles, 8 at a time: tri_hit's arithmetic lane by
  * lane (same operations, same order, FP_CONTRACT off, so each lane's U, V, W, T and det
  * are bit-identical to tri_hit's). A leaf [first, first + count) spans whole or
@@ -87,11 +109,8 @@ ALWAYS_INLINE bool leaf_hit(global const float8 *tri8, uint first, uint count, c
             float8 inv_det = (float8)(1.0f) / det;
             float8 t = T * inv_det;
             float8 tm = ok ? t : (float8)(INFINITY);
-            float4 m4 = OP_MIN(tm.lo, tm.hi);
-            float2 m2 = OP_MIN(m4.lo, m4.hi);
-            float m = OP_MIN(m2.x, m2.y);
-            uint bits = MASK8(ok & (tm == (float8)(m)));
-            uint j = bit_count8((bits & (0u - bits)) - 1u);     /* lowest set lane */
+            float m = hmin8(tm);
+            uint j = lowest_bit8(MASK8(ok & (tm == (float8)(m))));
             float8 sgn = (U + V + W) < zero ? (float8)(-1.0f) : (float8)(1.0f);
             int8 pick = lanes == (int8)((int)j);        /* other lanes may be inf/NaN */
             float8 uu = pick ? sgn * V * inv_det : zero, vv = pick ? sgn * W * inv_det : zero;

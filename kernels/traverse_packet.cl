@@ -34,30 +34,10 @@
 #define NODE_ROWS 8     /* lo_x lo_y lo_z hi_x hi_y hi_z child count, WIDTH values each */
 #define LANES8 ((int8)(0, 1, 2, 3, 4, 5, 6, 7))
 
-inline float hmin8(float8 v)
-{
-    float4 a = OP_MIN(v.lo, v.hi);
-    float2 b = OP_MIN(a.lo, a.hi);
-    return OP_MIN(b.x, b.y);
-}
-
-inline float hmax8(float8 v)
-{
-    float4 a = OP_MAX(v.lo, v.hi);
-    float2 b = OP_MAX(a.lo, a.hi);
-    return OP_MAX(b.x, b.y);
-}
-
 /* lane mask (0 / -1) of an 8-bit lane set */
 inline int8 lanes_of(uint bits)
 {
     return -(((int8)((int)bits) >> LANES8) & (int8)(1));
-}
-
-/* the lowest set bit's index of a nonzero 8-bit set */
-inline uint lowest_bit(uint bits)
-{
-    return bit_count8((bits & (0u - bits)) - 1u);
 }
 
 /* component k (0, 1, 2) per lane */
@@ -180,7 +160,7 @@ ALWAYS_INLINE void leaf_packet(global const float8 *tri8, uint first, uint count
         for (uint k = k0; any_edge && k < k1; ++k) {
             uint eb = edge_bits[k - k0] & MASK8(mask);
             while (eb) {
-                uint j = lowest_bit(eb);
+                uint j = lowest_bit8(eb);
                 eb &= eb - 1u;
                 Ray r = lane_ray(pk, j, tri_scale);
                 float t, u, v;
@@ -207,7 +187,7 @@ ALWAYS_INLINE void walk_solo(uint lanes, global const float *wnodes, global cons
                              uint node, const Packet *pk, Lanes *s, float tri_scale)
 {
     while (lanes) {
-        uint j = lowest_bit(lanes);
+        uint j = lowest_bit8(lanes);
         lanes &= lanes - 1u;
         Ray r = lane_ray(pk, j, tri_scale);
         float b = ((float *)&s->best)[j], u = ((float *)&s->bu)[j], v = ((float *)&s->bv)[j];
@@ -269,14 +249,14 @@ ALWAYS_INLINE void walk_packet(global const float *wnodes, global const float8 *
         s->n_nodes -= lm;
 #ifdef ANY_HIT
         while (leaf_bits) {
-            uint c = lowest_bit(leaf_bits);
+            uint c = lowest_bit8(leaf_bits);
             leaf_bits &= leaf_bits - 1u;
             leaf_packet(tri8, pc[c], pc[WIDTH + c], pk, hits[c], s, tri_scale);
         }
         if (!MASK8(s->live)) return;
         if (sp + bit_count8(inner_bits) > STACK_SIZE) { s->overflow = true; return; }
         while (inner_bits) {
-            uint c = lowest_bit(inner_bits);
+            uint c = lowest_bit8(inner_bits);
             inner_bits &= inner_bits - 1u;
             stack_node[sp] = pc[c];
             stack_t[sp] = -INFINITY;
@@ -286,7 +266,7 @@ ALWAYS_INLINE void walk_packet(global const float *wnodes, global const float8 *
 #else
         /* leaves nearest first, each while it starts before one of its rays' best hits */
         while (leaf_bits) {
-            uint j = lowest_bit(leaf_bits);
+            uint j = lowest_bit8(leaf_bits);
             float dj = dist[j];
             for (uint c = j + 1; c < WIDTH; ++c)
                 if ((leaf_bits & (1u << c)) && dist[c] < dj) { dj = dist[c]; j = c; }
@@ -298,7 +278,7 @@ ALWAYS_INLINE void walk_packet(global const float *wnodes, global const float8 *
         uint n_in = bit_count8(inner_bits);
         if (sp + n_in > STACK_SIZE) { s->overflow = true; return; }
         while (inner_bits) {
-            uint j = lowest_bit(inner_bits);
+            uint j = lowest_bit8(inner_bits);
             float dj = dist[j];
             for (uint c = j + 1; c < WIDTH; ++c)
                 if ((inner_bits & (1u << c)) && dist[c] >= dj) { dj = dist[c]; j = c; }
@@ -421,7 +401,7 @@ kernel void trace_packet(global const float *wnodes, uint n_nodes, global const 
     uint live = MASK8(s.live);
     if (live) {
         /* uniform: every live lane has the first live lane's signs and permutation */
-        uint j0 = lowest_bit(live);
+        uint j0 = lowest_bit8(live);
         int8 same = ~s.live |
             ((pk.nx == (int8)(((int *)&pk.nx)[j0])) & (pk.ny == (int8)(((int *)&pk.ny)[j0])) &
              (pk.nz == (int8)(((int *)&pk.nz)[j0])) & (pk.kx == (int8)(((int *)&pk.kx)[j0])) &
