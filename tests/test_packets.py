@@ -241,7 +241,8 @@ def test_rays_through_vertices_and_edges(width):
     aimed exactly at vertices, edge points and face centres, along the axes and
     diagonally; watertight: every ray hits (no crack between triangles), as single rays
     and brute force do."""
-    box = bvhcl.Mesh.from_triangles(_box_triangles())
+    import trimesh
+    box = bvhcl.Mesh.from_trimesh(trimesh.creation.box(extents=(2, 2, 2)))
     g = np.linspace(-1.0, 1.0, 9, dtype=np.float32)          # vertices, edges, centres
     X, Y = np.meshgrid(g, g)
     pts = np.stack([X.ravel(), Y.ravel()], 1)
@@ -265,15 +266,6 @@ def test_rays_through_vertices_and_edges(width):
     tree = bvhcl.build(grid, leaf_size=1, max_leaf_size=1).collapse(width)
     h = same_as_single(tree, o, d)
     assert (h.prim >= 0).all() and np.allclose(h.t, 1.0 - grid.vertices[0, 2])
-
-
-def _box_triangles():
-    c = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float64)
-    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
-    tri = []
-    for a, b, e, f in quads:
-        tri += [(c[a], c[b], c[e]), (c[a], c[e], c[f])]
-    return np.array(tri)
 
 
 def test_real_mesh_packets():
