@@ -161,12 +161,12 @@ class WideBVH(DeviceSyncedNodes):
                   return_steps=False, device=None, packets=True,
                   local_size=LOCAL_SIZE) -> Hits:
         """Closest hit per ray, as BVH.intersect (steps: wide nodes visited, triangles
-        tested; in a packet, the visits and tests the ray took part in). packets (default
-        True): trace 8 consecutive rays together where they
-        agree in direction signs and dominant axis (a camera's rays in raster order,
-        their shadow rays; see coherent()), the others one by one; the same hits up to
-        ties between triangles at equal t. False: every ray alone. local_size:
-        work-items per work-group (default 64; a work-item traces a packet or a ray)."""
+        tested; in a packet, the visits and tests the ray took part in). packets
+        (default True): trace 8 consecutive rays together where they agree in direction
+        signs and dominant axis (a camera's rays in raster order, their shadow rays; see
+        coherent()), the others one by one; the same hits up to ties between triangles
+        at equal t. False: every ray alone. local_size: work-items per work-group
+        (default 64; a work-item traces a packet or a ray)."""
         dev, bufs = self._device_buffers(device)
         ks = []
         t, prim, u, v, steps = trace_wide(dev, bufs, self.tri_scale, self.n_nodes, self.width,
