@@ -1,10 +1,10 @@
 """Packet traversal of wide trees (kernels/traverse_packet.cl, the default of
 WideBVH.intersect / occluded for rays that wide.coherent() finds coherent): 8
-consecutive rays per work-item. Checked against the
-single-ray traversal (packets=False) ray for ray, and against Embree or brute force, on
-coherent rays (where packets run as packets) and on packets whose rays disagree (where
-they go alone), with tail packets, per-ray limits, bad rays in a packet, rays through
-edges and vertices, and scaled scenes."""
+consecutive rays per work-item. Checked against the single-ray traversal
+(packets=False) ray for ray, and against Embree or brute force, on coherent rays (where
+packets run as packets) and on packets whose rays disagree (where they go alone), with
+tail packets, per-ray limits, bad rays in a packet, rays through edges and vertices,
+extreme rays and scaled scenes."""
 import numpy as np
 import pytest
 
@@ -15,6 +15,13 @@ from bvhcl.reference import EmbreeReference, brute_force, compare_hits
 from helpers import check_rays, nested_triangles
 
 WIDTHS = [4, 8]
+
+
+@pytest.fixture
+def always_packets(monkeypatch):
+    """The packet kernel for every query, incoherent rays too (whose packets then go
+    ray by ray inside it)."""
+    monkeypatch.setattr(bvhcl.wide, "coherent", lambda d: True)
 
 
 def same_as_single(tree, o, d, tmin=0.0, tmax=np.inf, exact=False):
@@ -87,13 +94,6 @@ def test_camera_rays_as_packets(scene, width):
         so, sd, tmin, tmax = rays.shadow_rays(mesh, hits.t, o, d)
         same_as_single(tree, so, sd, tmin, tmax)
         check_rays(tree, mesh, so, sd, ref=ref, tmin=tmin, tmax=tmax, brute=brute)
-
-
-@pytest.fixture
-def always_packets(monkeypatch):
-    """The packet kernel for every query, incoherent rays too (whose packets then go
-    ray by ray inside it)."""
-    monkeypatch.setattr(bvhcl.wide, "coherent", lambda d: True)
 
 
 def test_coherent_rays_are_told_apart():
