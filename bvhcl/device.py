@@ -176,6 +176,7 @@ class Device:
             self.context, properties=cl.command_queue_properties.PROFILING_ENABLE)
         self.is_oclgrind = _is_oclgrind(cl_device)
         self.is_cpu = bool(cl_device.type & cl.device_type.CPU) and not self.is_oclgrind
+        self.is_gpu = bool(cl_device.type & cl.device_type.GPU)
         self.has_fp64 = "cl_khr_fp64" in cl_device.extensions
         self.max_local = int(cl_device.max_work_group_size)
         self.cl_std = _opencl_c_std(cl_device)

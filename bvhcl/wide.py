@@ -165,7 +165,7 @@ class WideBVH(DeviceSyncedNodes):
         (default True): trace 8 consecutive rays together where they agree in direction
         signs and dominant axis (a camera's rays in raster order, their shadow rays; see
         coherent()), the others one by one; the same hits up to ties between triangles
-        at equal t. False: every ray alone. local_size: work-items per work-group
+        at equal t; not on GPU devices (see trace_wide). False: every ray alone. local_size: work-items per work-group
         (default 64; a work-item traces a packet or a ray)."""
         dev, bufs = self._device_buffers(device)
         ks = []
@@ -416,7 +416,9 @@ def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int
     """Traces the rays through a wide tree: where packets and the rays look coherent
     (coherent()), packets of 8 consecutive rays (kernels/traverse_packet.cl; the rays of
     a packet that disagree in direction go alone), else one ray per work-item
-    (kernels/traverse_wide.cl)."""
+    (kernels/traverse_wide.cl). Never packets on a GPU: its SIMT lanes already trace
+    neighbouring work-items' rays side by side, and a work-item's 8 rays would run one
+    after another there (not measured: no GPU here)."""
     nodes_buf, tri8_buf, prims_buf = bufs
     o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax,
                                                           finite=False)
@@ -426,7 +428,7 @@ def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int
     if n == 0 or n_nodes == 0:
         raise_bad_rays(o, d)
         return miss_results(n, any_hit, count_steps)
-    if packets and coherent(d):
+    if packets and not dev.is_gpu and coherent(d):
         k = dev.kernels("traverse_packet.cl", **defines)["trace_packet"]
         items = (n + PACKET - 1) // PACKET
     else:

@@ -96,6 +96,18 @@ def test_camera_rays_as_packets(scene, width):
         check_rays(tree, mesh, so, sd, ref=ref, tmin=tmin, tmax=tmax, brute=brute)
 
 
+def test_no_packets_on_a_gpu(monkeypatch):
+    """On a GPU device the single-ray kernel runs whatever the rays (its per-ray step
+    counts are the single-ray walk's)."""
+    mesh = scenes.icosphere(3)
+    tree = bvhcl.build(mesh).collapse(8)
+    o, d = rays.camera_rays(mesh, 32, 32)
+    single = tree.intersect(o, d, return_steps=True, packets=False)
+    assert not np.array_equal(tree.intersect(o, d, return_steps=True).steps, single.steps)
+    monkeypatch.setattr(bvhcl.get_device(), "is_gpu", True)
+    assert np.array_equal(tree.intersect(o, d, return_steps=True).steps, single.steps)
+
+
 def test_coherent_rays_are_told_apart():
     mesh = scenes.icosphere(3)
     assert bvhcl.wide.coherent(rays.camera_rays(mesh, 64, 64)[1])
