@@ -111,7 +111,7 @@ ALWAYS_INLINE bool leaf_hit(global const float8 *tri8, uint first, uint count, c
             float8 tm = ok ? t : (float8)(INFINITY);
             float m = hmin8(tm);
             uint j = lowest_bit8(MASK8(ok & (tm == (float8)(m))));
-            float8 sgn = (U + V + W) < zero ? (float8)(-1.0f) : (float8)(1.0f);
+            float8 sgn = flip ? (float8)(-1.0f) : (float8)(1.0f);    /* det's sign */
             int8 pick = lanes == (int8)((int)j);        /* other lanes may be inf/NaN */
             float8 uu = pick ? sgn * V * inv_det : zero, vv = pick ? sgn * W * inv_det : zero;
             float4 u4 = uu.lo + uu.hi, v4 = vv.lo + vv.hi;

@@ -137,12 +137,13 @@ ALWAYS_INLINE bool tri_hit(global const float *tri8, uint k, const Ray *r, float
      * (|det| >= FLT_MIN by operators: fabs is an out-of-line call on PoCL 3.0) */
     if (!(det >= FLT_MIN || det <= -FLT_MIN)) return false;
     float T = U * (r->sz * Az) + V * (r->sz * Bz) + W * (r->sz * Cz);
-    if (det < 0.0f) { det = -det; T = -T; }
+    float sgn = det < 0.0f ? -1.0f : 1.0f;      /* back-facing: flip det, T and u, v */
+    det = sgn * det;
+    T = sgn * T;
     /* written so that a NaN T (a tiny direction: sz * Az overflows to +-inf on both
      * sides of the origin) fails too */
     if (!(T >= tmin * det && T < tmax * det)) return false;
     float inv_det = 1.0f / det;
-    float sgn = (U + V + W) < 0.0f ? -1.0f : 1.0f;
     *t_out = T * inv_det;
     *u_out = sgn * V * inv_det;   /* Embree: p = (1-u-v) v0 + u v1 + v v2 */
     *v_out = sgn * W * inv_det;

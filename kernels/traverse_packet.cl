@@ -141,7 +141,7 @@ ALWAYS_INLINE void leaf_packet(global const float8 *tri8, uint first, uint count
             /* the first accepted, then only nearer ones: leaf_hit's nearest, lowest
              * index on ties, a t that rounds to inf included */
             int8 take = ok & ((t < m) | (mk < (int8)(0)));
-            float8 sgn = (U + V + W) < zero ? (float8)(-1.0f) : (float8)(1.0f);
+            float8 sgn = flip ? (float8)(-1.0f) : (float8)(1.0f);    /* det's sign */
             m = take ? t : m;
             mk = take ? (int8)((int)k) : mk;
             mu = take ? sgn * V * inv_det : mu;
