@@ -115,17 +115,22 @@ def test_spent_budget_skips_instead_of_running(tmp_path):
     assert "time budget" in (tmp_path / "summary.md").read_text()
 
 
+def _bench_module(name):
+    import importlib.util
+    import pathlib
+    path = pathlib.Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def test_quantized_experiment_is_conservative_and_traces_the_same():
     """bench/bench_quantized.py: every dequantised child box contains the exact one, and
     its patched kernel gives the uncompressed layout's hits."""
-    import importlib.util
-    import pathlib
     import numpy as np
     from bvhcl import rays, scenes
-    path = pathlib.Path(__file__).resolve().parents[1] / "bench" / "bench_quantized.py"
-    spec = importlib.util.spec_from_file_location("bench_quantized", path)
-    bq = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bq)
+    bq = _bench_module("bench_quantized")
     mesh = scenes.icosphere(3)
     wide = bvhcl.build(mesh).collapse(8)
     q, misses = bq.quantize(wide.nodes)
@@ -144,3 +149,20 @@ def test_quantized_experiment_is_conservative_and_traces_the_same():
                       wide.tri_scale)
     want = wide.intersect(o, d)
     assert (got.prim == want.prim).all() and np.array_equal(got.t, want.t)
+
+
+def test_textbook_binned_reference_matches_the_builders():
+    """bench/bench_binned_reference.py: its sweep is bvhcl's sweep_sah tree (same SAH), and
+    its binned trees are never better than the sweep; on a scene of one leaf both agree."""
+    import numpy as np
+    from bvhcl import scenes
+    ref = _bench_module("bench_binned_reference")
+    mesh = scenes.icosphere(3)
+    tri = mesh.vertices.astype(np.float64)[mesh.faces]
+    lo, hi = tri.min(1), tri.max(1)
+    sweep = ref.tree_sah(lo, hi, 0)
+    assert sweep == pytest.approx(bvhcl.build(mesh, method="sweep_sah").stats()["sah"], rel=1e-4)
+    for bins in (8, 32):
+        assert ref.tree_sah(lo, hi, bins) >= sweep * (1 - 1e-9)
+    assert ref.tree_sah(lo, hi, 8, sweep_above=0) == pytest.approx(sweep)
+    assert ref.tree_sah(lo[:3], hi[:3], 8) == pytest.approx(3.0)     # one leaf of 3
