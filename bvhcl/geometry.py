@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .device import Device, Timer
-from .mesh import Mesh
+from .mesh import Mesh, zero_area
 
 BOX_DTYPE = np.dtype([("lo", "<f4", 4), ("hi", "<f4", 4)])
 REDUCE_CHUNK = 1024
@@ -106,10 +106,14 @@ def tri_blocks(tris: np.ndarray, scale: float = 1.0) -> np.ndarray:
     """Leaf-ordered triangles (n, 3, 3) in the device layout both traversals read
     (kernels/bvh.h tri8_at): per block of 8 triangles 9 rows of 8 lanes, v0x v0y v0z
     v1x ... v2z (36 bytes a triangle; padding lanes 0), so a leaf is tested 8 triangles
-    at a time with float8 operations; times `scale` (the tree's tri_scale)."""
+    at a time with float8 operations; times `scale` (the tree's tri_scale). Zero-area
+    triangles collapse to their first corner, as on the device (kernels/bvh.h
+    traced_corners): then never hit."""
     nb = (len(tris) + 7) // 8
     out = np.zeros((max(nb, 1) * 8, 3, 3), np.float32)
     out[:len(tris)] = tris
+    flat = np.flatnonzero(zero_area(tris))
+    out[flat, 1:] = out[flat, :1]
     if scale != 1.0:
         out *= np.float32(scale)
     return np.ascontiguousarray(out.reshape(-1, 8, 9).transpose(0, 2, 1))

@@ -62,17 +62,24 @@ class Mesh:
         coordinate far smaller than the others' ((0,1,1), (0,0,0), (0,0,1.4e-24) has
         area 6.8e-25, and the watertight test hits it at (0,0,0), but from (0,1,1) both
         edges round to (0,-1,-1))."""
-        tri = self.triangles().astype(np.float64)
-        area = np.zeros(len(tri), bool)
-        for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-            cross = np.cross(tri[:, b] - tri[:, a], tri[:, c] - tri[:, a])
-            area |= np.any(cross != 0, axis=1)
         f = self.faces
         repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2])
-        return repeated | ~area
+        return repeated | zero_area(self.triangles())
 
     def __repr__(self):
         return f"<bvhcl.Mesh {len(self.vertices)} vertices, {len(self.faces)} faces>"
+
+
+def zero_area(tris: np.ndarray) -> np.ndarray:
+    """Triangles (n, 3, 3) whose edges' cross product, in float64, is exactly zero from
+    each corner in turn (Mesh.degenerate_mask; kernels/bvh.h zero_area is the same
+    test on the device)."""
+    tri = np.asarray(tris, np.float64)
+    area = np.zeros(len(tri), bool)
+    for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        cross = np.cross(tri[:, b] - tri[:, a], tri[:, c] - tri[:, a])
+        area |= np.any(cross != 0, axis=1)
+    return ~area
 
 
 def as_mesh(obj, faces=None) -> Mesh:

@@ -88,6 +88,7 @@ kernel void gather_triangles(global const float *vertices, global const uint *fa
             A[j] = load_point(vertices, f.x);
             B[j] = load_point(vertices, f.y);
             C[j] = load_point(vertices, f.z);
+            traced_corners(&A[j], &B[j], &C[j]);
         }
     }
     global float8 *q = tri8 + (size_t)b * TRI8_ROWS;

@@ -50,6 +50,7 @@ inline void gather_slot(uint s, global const float *vertices, global const uint 
     float4 a = load_point(vertices, f.x), b = load_point(vertices, f.y), c = load_point(vertices, f.z);
     *lo = vmin4(*lo, vmin4(vmin4(a, b), c));
     *hi = vmax4(*hi, vmax4(vmax4(a, b), c));
+    traced_corners(&a, &b, &c);
     a *= ts; b *= ts; c *= ts;
     global float *t8 = tri8 + tri8_at(s, 0, 0);
     t8[0] = a.x; t8[8] = a.y; t8[16] = a.z;

@@ -63,21 +63,74 @@ def test_empty_mesh(method):
     assert not bvh.occluded(np.zeros((5, 3)), np.ones((5, 3))).any()
 
 
+def _collinear_rays(corners, n=2000, seed=0):
+    """Rays from random origins aimed at points of a zero-area triangle's segment."""
+    rng = np.random.default_rng(seed)
+    target = corners[0] + rng.random((n, 1)) * (corners[2] - corners[0])
+    o = (target + rng.normal(size=(n, 3)) * 3).astype(np.float32)
+    return o, (target - o).astype(np.float32)
+
+
+# exactly collinear in float32 (p = x (1, 2, 3)), but not along an axis: the ray's shear
+# rounds these corners to a sliver, which the watertight test hit (~12% of the rays)
+COLLINEAR = np.array([[0.125, 0.25, 0.375], [0.5, 1.0, 1.5], [0.875, 1.75, 2.625]], np.float32)
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_degenerate_faces_stay_and_never_hit(method):
     good = scenes.icosphere(2)
     nv = len(good.vertices)
-    # zero-area (collinear) and repeated-index faces appended to a closed sphere
-    v = np.concatenate([good.vertices, [[0, 0, 0], [0.5, 0, 0], [1, 0, 0]]])
-    bad = np.array([[nv, nv + 1, nv + 2], [0, 0, 1], [3, 3, 3], [nv, nv, nv + 2]])
+    # zero-area (collinear) and repeated-index faces appended to a closed sphere, one
+    # collinear off the axes (outside the sphere)
+    off_axis = COLLINEAR + np.float32(3)
+    v = np.concatenate([good.vertices, [[0, 0, 0], [0.5, 0, 0], [1, 0, 0]], off_axis])
+    bad = np.array([[nv, nv + 1, nv + 2], [0, 0, 1], [3, 3, 3], [nv, nv, nv + 2],
+                    [nv + 3, nv + 4, nv + 5]])
     mesh = bvhcl.Mesh(v, np.concatenate([good.faces, bad]))
     bvh = bvhcl.build(mesh, method=method)
     check_build(bvh, mesh, n_random=2000, camera=32, brute=False)
-    assert bvh.stats()["degenerate_prims"] == 4
-    # rays straight through the degenerate faces' points
+    assert bvh.stats()["degenerate_prims"] == 5
+    # rays straight through the degenerate faces' points, and at the off-axis one
     o = np.array([[0.25, 0, -5], [0.5, 0, -5], [0, 0, -5]], np.float32)
-    hits = bvh.intersect(o, np.array([0, 0, 1.0]))
-    assert not np.isin(hits.prim, np.arange(good.n_faces, mesh.n_faces)).any()
+    d = np.broadcast_to(np.array([0, 0, 1.0], np.float32), o.shape)
+    co, cd = _collinear_rays(off_axis)
+    o, d = np.concatenate([o, co]), np.concatenate([d, cd])
+    wide = bvh.collapse(8)
+    for hits in (bvh.intersect(o, d), wide.intersect(o, d), wide.intersect(o, d, packets=False)):
+        assert not np.isin(hits.prim, np.arange(good.n_faces, mesh.n_faces)).any()
+
+
+def test_collinear_triangle_is_never_hit():
+    """Zero area as Mesh.degenerate_mask decides it is never hit by any traversal, after
+    a build, a load (host triangle blocks) and a refit that makes a triangle collinear."""
+    mesh = bvhcl.Mesh(COLLINEAR, [[0, 1, 2]])
+    assert mesh.degenerate_mask().tolist() == [True]
+    assert bvhcl.analyze(mesh)["degenerate"] == 1
+    o, d = _collinear_rays(COLLINEAR)
+    bvh = bvhcl.build(mesh)
+    wide = bvh.collapse(8)
+    for name, hit in [("binary", bvh.intersect(o, d).prim >= 0), ("occluded", bvh.occluded(o, d)),
+                      ("BVH8", wide.intersect(o, d).prim >= 0),
+                      ("BVH8 single", wide.intersect(o, d, packets=False).prim >= 0),
+                      ("BVH8 occluded", wide.occluded(o, d))]:
+        assert not hit.any(), name
+    # the same ray set hits the triangle moved off its line: the rays do reach it
+    off = COLLINEAR.copy()
+    off[1] += np.float32(0.25) * np.array([1, -1, 0], np.float32)
+    moved = bvhcl.build(bvhcl.Mesh(off, [[0, 1, 2]]))
+    assert (moved.intersect(o, d).prim >= 0).sum() > 100
+    # refit: the moved triangle made collinear again on the device
+    moved.refit(COLLINEAR)
+    assert not (moved.intersect(o, d).prim >= 0).any()
+    assert not (moved.collapse(8).intersect(o, d).prim >= 0).any()
+
+
+def test_collinear_triangle_never_hit_after_load(tmp_path):
+    mesh = bvhcl.Mesh(COLLINEAR, [[0, 1, 2]])
+    o, d = _collinear_rays(COLLINEAR, seed=1)
+    path = tmp_path / "tree.npz"
+    bvhcl.build(mesh).save(path)
+    assert not (bvhcl.load(path).intersect(o, d).prim >= 0).any()
 
 
 @pytest.mark.parametrize("method", METHODS)
