@@ -17,6 +17,7 @@ from __future__ import annotations
 import pathlib
 
 import numpy as np
+import pyopencl as cl
 
 from .builders import LeafPolicy
 from .cost import CostModel, box_areas
@@ -165,8 +166,10 @@ class WideBVH(DeviceSyncedNodes):
         (default True): trace 8 consecutive rays together where they agree in direction
         signs and dominant axis (a camera's rays in raster order, their shadow rays; see
         coherent()), the others one by one; the same hits up to ties between triangles
-        at equal t; not on GPU devices (see trace_wide). False: every ray alone. local_size: work-items per work-group
-        (default 64; a work-item traces a packet or a ray)."""
+        at equal t; not on GPU devices (see trace_wide). False: every ray alone.
+        local_size: work-items per work-group (default 64; a work-item traces a packet
+        or a ray), an integer from 1 to the device's (and kernel's) largest work-group;
+        ValueError otherwise."""
         dev, bufs = self._device_buffers(device)
         ks = []
         t, prim, u, v, steps = trace_wide(dev, bufs, self.tri_scale, self.n_nodes, self.width,
@@ -420,6 +423,13 @@ def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int
     neighbouring work-items' rays side by side, and a work-item's 8 rays would run one
     after another there (not measured: no GPU here)."""
     nodes_buf, tri8_buf, prims_buf = bufs
+    if not isinstance(packets, (bool, np.bool_)):
+        raise ValueError(f"packets: expected True or False, got {packets!r}")
+    if (isinstance(local, (bool, np.bool_)) or not isinstance(local, (int, np.integer))
+            or not 1 <= local <= dev.max_local):
+        raise ValueError(f"local_size: expected an integer in [1, {dev.max_local}] (the "
+                         f"device's largest work-group), got {local!r}")
+    local = int(local)
     o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax,
                                                           finite=False)
     n = len(o)
@@ -433,6 +443,11 @@ def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int
         items = (n + PACKET - 1) // PACKET
     else:
         k, items = dev.kernels("traverse_wide.cl", **defines)["trace_wide"], n
+    if local > 64:              # within the device's limit; a kernel may have a lower one
+        limit = k.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, dev.cl_device)
+        if local > limit:
+            raise ValueError(f"local_size: {local} is more than this kernel's largest "
+                             f"work-group on {dev.name}, {limit}")
     ob, db, tmin_b, tmax_b = ray_buffers(dev, o, d, tmin_a, tmax_a)
     out = result_buffers(dev, n, count_steps)
     ev = dev.run(k, items, nodes_buf, n_nodes, tri8_buf, float(tri_scale), prims_buf, ob, db, n,

@@ -293,3 +293,31 @@ def test_real_mesh_packets():
     so, sd, tmin, tmax = rays.shadow_rays(mesh, hits.t, o, d)
     same_as_single(tree, so, sd, tmin, tmax)
 
+
+
+@pytest.mark.parametrize("bad", [0, -1, 64.0, None, "64", True, 10 ** 6])
+def test_local_size_checked(bad):
+    """local_size: an integer in [1, the device's largest work-group], named when not."""
+    wide = bvhcl.build(scenes.icosphere(1)).collapse(8)
+    o, d = np.zeros((4, 3), np.float32), np.ones((4, 3), np.float32)
+    for query in (wide.intersect, wide.occluded):
+        with pytest.raises(ValueError, match="local_size"):
+            query(o, d, local_size=bad)
+
+
+@pytest.mark.parametrize("bad", ["no", None, 1])
+def test_packets_flag_checked(bad):
+    wide = bvhcl.build(scenes.icosphere(1)).collapse(8)
+    with pytest.raises(ValueError, match="packets"):
+        wide.intersect(np.zeros((4, 3)), np.ones((4, 3)), packets=bad)
+
+
+@pytest.mark.parametrize("local", [1, 3, 1000])
+def test_odd_local_sizes_trace_the_same(local):
+    mesh = scenes.icosphere(2)
+    wide = bvhcl.build(mesh).collapse(8)
+    o, d = rays.random_rays(mesh, 3001, seed=4)
+    want = wide.intersect(o, d)
+    for packets in (True, False):
+        got = wide.intersect(o, d, packets=packets, local_size=np.int64(local))
+        assert (got.prim == want.prim).all()
