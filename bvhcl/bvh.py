@@ -459,8 +459,8 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
         raise ValueError(f"method {method!r}: unknown option(s) {', '.join(sorted(unknown))} "
                          f"(its options: {known})")
     # numpy scalars as Python values: options are saved as JSON (BVH.save)
-    opts = {**builder.defaults, **{k: v.item() if isinstance(v, np.generic) else v
-                                   for k, v in options.items()}}
+    opts = builder.checked({**builder.defaults, **{k: v.item() if isinstance(v, np.generic) else v
+                                                   for k, v in options.items()}})
     if max_leaf_size is None:
         max_leaf_size = max(8, leaf_size) if isinstance(leaf_size, (int, np.integer)) else 8
     policy = LeafPolicy(leaf_size, max_leaf_size)       # ValueErrors name the argument

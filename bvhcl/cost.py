@@ -24,6 +24,14 @@ class CostModel:
             object.__setattr__(self, name, v)
 
 
+def integer_in(name: str, v, lo: int, hi: int) -> int:
+    """v as an int in [lo, hi]; ValueError naming `name` otherwise (bools, floats and
+    strings included): the builders' integer options and the leaf policy."""
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
+        raise ValueError(f"{name}: expected an integer in [{lo}, {hi}], got {v!r}")
+    return int(v)
+
+
 def real_number(name: str, v) -> float:
     """v as a float; ValueError naming `name` for anything but a real number (bools and
     strings included)."""

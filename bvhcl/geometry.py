@@ -185,12 +185,18 @@ def morton_axes(lo, hi, bits: int):
     return rows, k, max_q
 
 
+def check_morton_bits(bits) -> int:
+    if isinstance(bits, (bool, np.bool_)) or not isinstance(bits, (int, np.integer)) or \
+            bits not in MORTON_BITS:
+        raise ValueError(f"morton_bits: expected one of {MORTON_BITS}, got {bits!r}")
+    return int(bits)
+
+
 def morton_codes(dev: Device, geom: Geometry, bits: int, timer: Timer, stage: str = "morton"):
     """(codes, ids): Morton code of every centroid (uint for 30 bits, ulong for 63) and
     the identity permutation, ready for radix_sort(key_bits=bits). One 32-byte read of
     the centroid bounds picks the live axes."""
-    if bits not in MORTON_BITS:
-        raise ValueError(f"morton_bits: expected one of {MORTON_BITS}, got {bits!r}")
+    bits = check_morton_bits(bits)
     n = geom.n
     cb = dev.read(reduce_bounds(dev, geom.centroids, n, timer, points=True), BOX_DTYPE, 1)[0]
     rows, k, max_q = morton_axes(cb["lo"], cb["hi"], bits)

@@ -20,16 +20,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from .cost import integer_in
+
 TREELET_LEAVES = 7
 ROUNDS_MAX = 3
 
 
 def check_rounds(rounds) -> int:
-    if isinstance(rounds, (bool, np.bool_)) or not isinstance(rounds, (int, np.integer)) \
-            or not 0 <= rounds <= ROUNDS_MAX:
-        raise ValueError(f"treelet_rounds: expected an integer in [0, {ROUNDS_MAX}], "
-                         f"got {rounds!r}")
-    return int(rounds)
+    return integer_in("treelet_rounds", rounds, 0, ROUNDS_MAX)
 
 
 def split_table(leaves: int = TREELET_LEAVES):

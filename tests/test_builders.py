@@ -141,6 +141,21 @@ def test_deterministic(method):
     assert (a.nodes.tobytes() == b.nodes.tobytes()) and (a.prim_ids == b.prim_ids).all()
 
 
+@pytest.mark.parametrize("faces", [0, 1, 4])
+@pytest.mark.parametrize("method, option", [("binned_sah", {"bins": 0}),
+                                            ("lbvh", {"morton_bits": "x"}),
+                                            ("lbvh", {"treelet_rounds": -1}),
+                                            ("ploc", {"radius": 10 ** 6}),
+                                            ("ploc", {"morton_bits": 31})])
+def test_options_checked_on_tiny_meshes(faces, method, option):
+    """Meshes of at most leaf_size faces (one leaf, no builder run) and empty ones check
+    the builder's options as any other: a bad one is never stored or saved."""
+    mesh = scenes.random_soup(faces, seed=1) if faces else \
+        bvhcl.Mesh(np.zeros((0, 3)), np.zeros((0, 3), int))
+    with pytest.raises(ValueError, match=next(iter(option))):
+        bvhcl.build(mesh, method=method, **option)
+
+
 def test_unknown_method_and_option():
     mesh = scenes.icosphere(1)
     with pytest.raises(ValueError, match="unknown builder"):

@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
-import numpy as np
+from ..cost import integer_in
 
 MAX_LEAF = 64     # the largest leaf_size and max_leaf_size build() accepts
 
@@ -19,16 +19,10 @@ class LeafPolicy:
     max_leaf_size: int = 8    # cost-based termination never makes a leaf larger than this
 
     def __post_init__(self):
-        ls, ms = self.leaf_size, self.max_leaf_size
-        if isinstance(ls, (bool, np.bool_)) or not (isinstance(ls, (int, np.integer)) and
-                                                     1 <= ls <= MAX_LEAF):
-            raise ValueError(f"leaf_size: expected an integer in [1, {MAX_LEAF}], got {ls!r}")
-        if isinstance(ms, (bool, np.bool_)) or not (isinstance(ms, (int, np.integer)) and
-                                                     ls <= ms <= MAX_LEAF):
-            raise ValueError(f"max_leaf_size: expected an integer in [leaf_size={ls}, "
-                             f"{MAX_LEAF}], got {ms!r}")
-        object.__setattr__(self, "leaf_size", int(ls))
-        object.__setattr__(self, "max_leaf_size", int(ms))
+        ls = integer_in("leaf_size", self.leaf_size, 1, MAX_LEAF)
+        ms = integer_in("max_leaf_size (at least leaf_size)", self.max_leaf_size, ls, MAX_LEAF)
+        object.__setattr__(self, "leaf_size", ls)
+        object.__setattr__(self, "max_leaf_size", ms)
 
 
 @dataclass
@@ -69,14 +63,19 @@ class Builder:
     build: Callable          # (geom, policy, cost, timer, **options) -> RawTree
     defaults: dict           # option -> default
     doc: str
+    checks: dict             # option -> check(value) -> value (ValueError naming it)
+
+    def checked(self, options: dict) -> dict:
+        """The options with every value checked (bvh.build, before any shortcut)."""
+        return {k: self.checks[k](v) if k in self.checks else v for k, v in options.items()}
 
 
 BUILDERS: dict[str, Builder] = {}
 
 
-def register(name: str, doc: str, **defaults):
+def register(name: str, doc: str, checks: dict | None = None, **defaults):
     def deco(fn):
-        BUILDERS[name] = Builder(name, fn, defaults, doc)
+        BUILDERS[name] = Builder(name, fn, defaults, doc, dict(checks or {}))
         return fn
     return deco
 

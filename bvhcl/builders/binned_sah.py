@@ -49,6 +49,7 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
+from ..cost import integer_in
 from ..geometry import reduce_bounds
 from ..prims import exclusive_scan
 from . import RawTree, register
@@ -76,17 +77,9 @@ def _small_max(n: int) -> int:
     return int(min(SMALL_MAX, max(SMALL_MIN, n // SMALL_DIV)))
 
 
-def check_bins(bins) -> int:
-    if isinstance(bins, (bool, np.bool_)) or not isinstance(bins, (int, np.integer)) \
-            or not 2 <= bins <= MAX_BINS:
-        raise ValueError(f"bins: expected an integer in [2, {MAX_BINS}], got {bins!r}")
-    return int(bins)
-
-
 @register("binned_sah", "binned SAH per level (bins=32): the default, fast high-quality builder",
-          bins=32)
+          checks={"bins": lambda v: integer_in("bins", v, 2, MAX_BINS)}, bins=32)
 def build_binned_sah(geom, policy, cost, timer, bins=32):
-    bins = check_bins(bins)
     dev, n = geom.dev, geom.n
     if n >= MAX_PRIMS:
         raise ValueError(f"mesh: binned_sah supports fewer than {MAX_PRIMS} triangles, got {n}")

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import MORTON_BITS, gather_boxes, morton_codes
+from ..geometry import check_morton_bits, gather_boxes, morton_codes
 from ..prims import radix_sort
 from ..treelet import check_rounds, restructure
 from . import BottomUp, RawTree, collapse_rule, register
@@ -31,18 +31,15 @@ from . import BottomUp, RawTree, collapse_rule, register
 
 def sorted_morton(geom, bits: int, timer):
     """(sorted codes, primitive ids in Morton order): shared with PLOC."""
-    if isinstance(bits, (bool, np.bool_)) or not isinstance(bits, (int, np.integer)) or \
-            bits not in MORTON_BITS:
-        raise ValueError(f"morton_bits: expected one of {MORTON_BITS}, got {bits!r}")
     codes, ids = morton_codes(geom.dev, geom, bits, timer, stage="morton")
     return radix_sort(geom.dev, codes, ids, geom.n, key_bits=bits, timer=timer, stage="sort",
                       key_dtype=np.uint64 if bits > 32 else np.uint32)
 
 
 @register("lbvh", "Morton codes + radix sort + bottom-up radix tree (fastest build)",
+          checks={"morton_bits": check_morton_bits, "treelet_rounds": check_rounds},
           morton_bits=30, treelet_rounds=0)
 def build_lbvh(geom, policy, cost, timer, morton_bits=30, treelet_rounds=0):
-    treelet_rounds = check_rounds(treelet_rounds)
     dev, n = geom.dev, geom.n
     codes, order = sorted_morton(geom, morton_bits, timer)
     ks = dev.kernels("lbvh.cl", MORTON_BITS=morton_bits)

@@ -56,6 +56,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..cost import integer_in
+from ..geometry import check_morton_bits
 from ..prims import SCAN_BLOCK, exclusive_scan
 from ..traverse import MAX_DEPTH
 from ..treelet import check_rounds, restructure
@@ -73,18 +75,11 @@ COMPACT_CHUNKS_MAX = SCAN_BLOCK // 2
 RADIUS_MAX = 64
 
 
-def check_radius(radius):
-    if isinstance(radius, bool) or not isinstance(radius, (int, np.integer)) \
-            or not 1 <= radius <= RADIUS_MAX:
-        raise ValueError(f"radius: expected an integer in [1, {RADIUS_MAX}], got {radius!r}")
-    return int(radius)
-
-
 @register("ploc", "parallel locally-ordered clustering over Morton order (SAH-like quality)",
+          checks={"radius": lambda v: integer_in("radius", v, 1, RADIUS_MAX),
+                  "morton_bits": check_morton_bits, "treelet_rounds": check_rounds},
           radius=16, morton_bits=30, treelet_rounds=1)
 def build_ploc(geom, policy, cost, timer, radius=16, morton_bits=30, treelet_rounds=1):
-    radius = check_radius(radius)
-    treelet_rounds = check_rounds(treelet_rounds)
     dev, n = geom.dev, geom.n
     _, order = sorted_morton(geom, morton_bits, timer)
     ks = dev.kernels("ploc.cl", RADIUS=radius)
