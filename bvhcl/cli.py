@@ -138,6 +138,15 @@ def cmd_demo(args):
 PASS_THROUGH = {"bench": "bench", "stress": "stress"}
 
 
+def device_spec(text: str):
+    """argparse type for --device: a bare number is the index `bvhcl devices` prints (as
+    bvhcl.get_device(int)); anything else a name substring or pyopencl's 'P:D'."""
+    return int(text) if text.strip().isdigit() else text
+
+
+DEVICE_HELP = "index from `bvhcl devices`, a name substring, or 'platform:device'"
+
+
 def positive_int(text: str) -> int:
     """argparse type: an integer >= 1."""
     try:
@@ -176,7 +185,7 @@ def main(argv=None):
                    choices=methods() + ["auto"])
     b.add_argument("--leaf-size", type=int, default=4)
     b.add_argument("--runs", type=positive_int, default=1, help="builds to take the median of")
-    b.add_argument("--device", default=None)
+    b.add_argument("--device", type=device_spec, default=None, help=DEVICE_HELP)
     b.add_argument("--out", default=None, help="save the BVH (.npz)")
     t = sub.add_parser("trace", help="trace rays; Mrays/s and agreement with Embree")
     t.add_argument("mesh", nargs="?", default="default")
@@ -184,7 +193,7 @@ def main(argv=None):
                    choices=methods() + ["auto"])
     t.add_argument("--rays", choices=["camera", "random"], default="camera")
     t.add_argument("--n", type=positive_int, default=262_144)
-    t.add_argument("--device", default=None)
+    t.add_argument("--device", type=device_spec, default=None, help=DEVICE_HELP)
     sub.add_parser("bench", help="benchmark suite (python -m bvhcl bench --help)")
     sub.add_parser("stress", help="stress suite table (python -m bvhcl stress --help)")
     dm = sub.add_parser("demo", help="build + trace the bundled scene with every method")

@@ -15,6 +15,18 @@ def test_devices():
     assert r.returncode == 0 and "pthread" in r.stdout
 
 
+def test_device_index_is_the_listed_one():
+    """--device N picks line [N] of `bvhcl devices` (a bare number once meant pyopencl's
+    platform N, which lists Oclgrind first here)."""
+    listed = run("devices").stdout.splitlines()
+    for i, line in enumerate(listed[:2]):
+        r = run("build", "--method", "midpoint",
+                "--device", str(i))
+        assert r.returncode == 0, r.stderr
+        name = line.split("] ", 1)[1].split("  (")[0]
+        assert f"device {name}" in r.stdout, (line, r.stdout)
+
+
 def test_build_and_save(tmp_path):
     out = tmp_path / "b.npz"
     r = run("build", "--method", "midpoint", "--out", str(out))
@@ -40,7 +52,8 @@ def test_bad_input_is_one_error_line(tmp_path):
     cases = [(("build", str(tmp_path / "none.obj")), "does not exist"),
              (("build", str(tmp_path)), "is a directory"),
              (("build", "--leaf-size", "0"), "leaf_size: expected an integer"),
-             (("build", "--device", "99"), "no such platform:device"),
+             (("build", "--device", "99"), "index 99 out of range"),
+             (("build", "--device", "0:99"), "no such platform:device"),
              (("build", "--runs", "0"), "expected an integer >= 1"),
              (("build", "--out", str(tmp_path / "no_dir" / "x.npz")), "cannot write"),
              (("trace", "--n", "-5"), "expected an integer >= 1"),
