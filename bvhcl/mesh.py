@@ -94,6 +94,10 @@ def as_mesh(obj, faces=None) -> Mesh:
         return Mesh(*obj)
     if hasattr(obj, "vertices") and hasattr(obj, "faces"):
         return Mesh.from_trimesh(obj)
+    if isinstance(obj, list) and len(obj) == 2:
+        pair = _vertices_faces_pair(obj)
+        if pair is not None:
+            return Mesh(*pair)
     try:
         arr = np.asarray(obj)
     except ValueError:                      # ragged: a [vertices, faces] list?
@@ -105,6 +109,24 @@ def as_mesh(obj, faces=None) -> Mesh:
         return Mesh.from_triangles(arr)
     raise ValueError("mesh: expected a Mesh, (vertices, faces), an (n, 3, 3) triangle array, "
                      f"a trimesh.Trimesh or a file path; got {type(obj).__name__}")
+
+
+def _vertices_faces_pair(obj: list):
+    """A two-item list read as [vertices, faces] when it can only be that: two (k, 3)
+    arrays, unless both are (3, 3), which is also two triangles; then float vertices
+    with integer faces are the pair, anything else the two triangles (an (n, 3, 3) list,
+    integer corners included). None: not a pair (the caller goes on)."""
+    try:
+        a, b = np.asarray(obj[0]), np.asarray(obj[1])
+    except ValueError:
+        return None
+    if not (a.ndim == 2 and b.ndim == 2 and a.shape[1] == 3 and b.shape[1] == 3):
+        return None
+    if a.shape != (3, 3) or b.shape != (3, 3):
+        return a, b
+    if np.issubdtype(b.dtype, np.integer) and np.issubdtype(a.dtype, np.floating):
+        return a, b
+    return None
 
 
 def _check_indices(f: np.ndarray, n_vertices: int):

@@ -116,6 +116,16 @@ def test_vertices_faces_list_and_triangle_list():
     assert as_mesh([v, f]).n_faces == 1                    # a ragged [vertices, faces] list
     tri = [[[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 0, 1], [1, 0, 1], [0, 1, 1]]]
     assert as_mesh(tri).n_faces == 2                       # an (n, 3, 3) nested list
+    # [vertices, faces] whatever the shapes: both (3, 3) was read as two triangles, the
+    # face indices as corners; both (4, 3) was refused
+    v3 = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
+    f3 = np.array([[0, 1, 2], [0, 2, 1], [1, 2, 0]])
+    m = as_mesh([v3, f3])
+    assert m.n_faces == 3 and (m.faces == f3).all() and len(m.vertices) == 3
+    v4 = np.r_[v3, [[1, 1, 0]]]
+    f4 = np.array([[0, 1, 2], [1, 2, 3], [0, 2, 3], [0, 1, 3]])
+    assert as_mesh([v4, f4]).n_faces == 4 and as_mesh([v4, f3[:2]]).n_faces == 2
+    assert as_mesh([v3, v3 + 1]).n_faces == 2              # two float triangles stay two
 
 
 def test_mesh_arrays_are_read_only():
@@ -126,7 +136,8 @@ def test_mesh_arrays_are_read_only():
         mesh.vertices += 1
     with pytest.raises(ValueError, match="read-only"):
         mesh.faces[0, 0] = 1
-    bvh = bvhcl.build(bvhcl.scenes.icosphere(2))
+    from bvhcl import scenes
+    bvh = bvhcl.build(scenes.icosphere(2))
     bvh.refit(bvh.mesh.vertices * 2)
     with pytest.raises(ValueError, match="read-only"):
         bvh.mesh.vertices[0] = 0
