@@ -83,7 +83,8 @@ def zero_area(tris: np.ndarray) -> np.ndarray:
 
 
 def as_mesh(obj, faces=None) -> Mesh:
-    """Mesh from a Mesh, (vertices, faces), an (n,3,3) array, a trimesh.Trimesh or a path."""
+    """Mesh from a Mesh, (vertices, faces) or [vertices, faces] (see _vertices_faces_pair),
+    an (n,3,3) array, a trimesh.Trimesh or a path."""
     if faces is not None:
         return Mesh(obj, faces)
     if isinstance(obj, Mesh):
