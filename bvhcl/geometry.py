@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 from dataclasses import dataclass
 
@@ -142,6 +143,33 @@ def tri_scale(lo, hi) -> float:
     _, e = math.frexp(big)                    # big = f * 2^e, f in [0.5, 1)
     top = max(0, min(TRI_TOP, (128 - e) // 2 - 4)) if big > 1.0 else 0
     return math.ldexp(1.0, max(-126, min(126, top - e)))
+
+
+def too_small_to_hit(mesh: Mesh, s: float) -> np.ndarray:
+    """Faces that the float32 triangle test can never hit in units of s (tri_scale): its
+    determinant, the triangle's doubled area projected along the ray, is at most
+    sqrt(3) s^2 |e1 x e2| (the ray's dominant component is at least 1/sqrt(3) of it) and
+    then below float32's smallest normal, which the test rejects. Zero-area faces are
+    left out (never hit anyway). A host pass (float64): bvh.build runs it only for
+    scaled scenes (s != 1), where one far triangle can shrink all the others below it."""
+    if mesh.n_faces == 0:
+        return np.zeros(0, bool)
+    tri = mesh.triangles().astype(np.float64)
+    twice_area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    return (twice_area > 0) & (np.sqrt(3.0) * s * s * twice_area < 2.0 ** -126)
+
+
+def warn_too_small(mesh: Mesh, s: float):
+    """RuntimeWarning naming the faces too_small_to_hit finds in a scaled scene."""
+    if s == 1.0:
+        return
+    lost = np.flatnonzero(too_small_to_hit(mesh, s))
+    if len(lost):
+        warnings.warn(f"mesh: {len(lost)} of {mesh.n_faces} faces are too small to be hit at "
+                      f"this scene's size (first: face {lost[0]}): the float32 triangle test "
+                      f"runs in units of {s:g} (tri_scale, set by the largest coordinate so "
+                      f"that far hits do not overflow), where their determinant underflows",
+                      RuntimeWarning, stacklevel=3)
 
 
 def scale_triangles(dev: Device, tri8, n: int, s: float, timer: Timer):

@@ -283,6 +283,30 @@ def test_scaled_scene_keeps_small_detail():
             assert compare_hits(tree.intersect(o, d), want)["mismatches"] == 0
 
 
+@pytest.mark.parametrize("far, lost", [(1e20, False), (1e22, False), (1e25, True), (1e30, True)])
+def test_detail_lost_to_a_far_triangle_is_warned(far, lost):
+    """Beyond float32's range for both (a unit sphere beside a triangle 1e25 away), the
+    sphere cannot be hit in the scaled units: a RuntimeWarning says so, naming the faces;
+    where the hits are all found, no warning."""
+    import warnings
+    sph = scenes.icosphere(2)
+    V = np.vstack([sph.vertices, [[far, far, -far], [far, 0.9 * far, -far], [0.9 * far, far, -far]]])
+    F = np.vstack([sph.faces, [[len(sph.vertices), len(sph.vertices) + 1, len(sph.vertices) + 2]]])
+    mesh = bvhcl.Mesh(V.astype(np.float64), F)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        bvh = bvhcl.build(mesh)
+        bvhcl.build(mesh, leaf_size=64)                  # the one-leaf path too
+    msgs = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    o, d = rays.random_rays(sph, 2000, seed=5)
+    hits = (bvh.intersect(o, d).prim >= 0).sum()
+    if lost:
+        assert len(msgs) == 2 and f"{sph.n_faces} of {mesh.n_faces} faces" in msgs[0]
+        assert hits == 0
+    else:
+        assert msgs == [] and hits > 1000
+
+
 @pytest.mark.parametrize("start, end", [(1e25, 1.0), (1.0, 1e25), (1e-25, 1.0)])
 def test_triangle_units_follow_refits(start, end, tmp_path):
     # a refit across 2^+-40 units: the triangles are rebuilt in the new root box's units
