@@ -24,11 +24,13 @@ class CostModel:
             object.__setattr__(self, name, v)
 
 
-def integer_in(name: str, v, lo: int, hi: int) -> int:
+def integer_in(name: str, v, lo: int, hi: int, lo_from: str = "") -> int:
     """v as an int in [lo, hi]; ValueError naming `name` otherwise (bools, floats and
-    strings included): the builders' integer options and the leaf policy."""
+    strings included): the builders' integer options and the leaf policy. lo_from: what
+    lo comes from, for the message ("leaf_size" -> [leaf_size=4, 64])."""
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
-        raise ValueError(f"{name}: expected an integer in [{lo}, {hi}], got {v!r}")
+        low = f"{lo_from}={lo}" if lo_from else f"{lo}"
+        raise ValueError(f"{name}: expected an integer in [{low}, {hi}], got {v!r}")
     return int(v)
 
 

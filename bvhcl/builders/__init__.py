@@ -20,7 +20,7 @@ class LeafPolicy:
 
     def __post_init__(self):
         ls = integer_in("leaf_size", self.leaf_size, 1, MAX_LEAF)
-        ms = integer_in("max_leaf_size (at least leaf_size)", self.max_leaf_size, ls, MAX_LEAF)
+        ms = integer_in("max_leaf_size", self.max_leaf_size, ls, MAX_LEAF, lo_from="leaf_size")
         object.__setattr__(self, "leaf_size", ls)
         object.__setattr__(self, "max_leaf_size", ms)
 
