@@ -19,7 +19,7 @@ from .builders.auto import candidates as auto_candidates
 from .cost import CostModel, sah_cost
 from .device import Timer, get_device
 from .finalize import NODE_DTYPE, finalize
-from .geometry import tri8_bytes, tri_scale, upload, warn_too_small
+from .geometry import too_small_to_hit, tri8_bytes, tri_scale, upload, warn_too_small
 from .mesh import Mesh, as_mesh
 from .synced import DeviceSyncedNodes
 
@@ -475,7 +475,9 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
     if mesh.n_faces <= policy.leaf_size:      # one leaf: no builder, no kernel launch
         bvh = BVH(mesh, single_leaf(mesh), np.arange(mesh.n_faces, dtype=np.uint32), 0, method,
                   opts, cost, policy, timings={"total": 0.0, "wall": 0.0}, device=dev)
-        warn_too_small(mesh, bvh.tri_scale)
+        if bvh.tri_scale != 1.0:
+            lost = np.flatnonzero(too_small_to_hit(mesh, bvh.tri_scale))
+            warn_too_small(len(lost), lost[0] if len(lost) else -1, mesh.n_faces, bvh.tri_scale)
         return bvh
     compile0 = dev.compile_seconds
     timer = Timer()
@@ -516,7 +518,7 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
               cost, policy, timings, compile_s, dev, (fin.nodes_buf, fin.tris_buf, fin.prims_buf),
               fin.tri_scale)
     bvh._nodes_stale = True         # the nodes are on the device; read on first access (synced.py)
-    warn_too_small(mesh, fin.tri_scale)
+    warn_too_small(*fin.too_small, mesh.n_faces, fin.tri_scale)
     return bvh
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from .builders import BottomUp, LeafPolicy, RawTree, collapse_rule
 from .cost import CostModel
 from .device import Timer
-from .geometry import Geometry, gather_triangles, scale_triangles, tri_scale
+from .geometry import Geometry, count_too_small, gather_triangles, scale_triangles, tri_scale
 from .prims import exclusive_scan, sort_blocks
 
 NODE_DTYPE = np.dtype([("lo", "<f4", (3,)), ("first", "<u4"), ("hi", "<f4", (3,)), ("count", "<u4")])
@@ -35,6 +35,7 @@ class Finalized:
     tris_buf: object
     depth: int
     tri_scale: float        # tris_buf is in these units (geometry.tri_scale)
+    too_small: tuple = (0, -1)  # scaled scenes: faces too small to be hit, the first face
 
 
 def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
@@ -59,7 +60,10 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
     root, host_prims = dev.read_all((nodes, NODE_DTYPE, 1), (prims, np.uint32, geom.n))
     scale = tri_scale(root["lo"][0], root["hi"][0]) if n_nodes else 1.0
     scale_triangles(dev, tris, geom.n, scale, timer)
-    return Finalized(n_nodes, host_prims, nodes, prims, tris, depth, scale)
+    lost = count_too_small(dev, tris, geom.n, timer) if scale != 1.0 else (0, -1)
+    if lost[0]:
+        lost = (lost[0], int(host_prims[lost[1]]))
+    return Finalized(n_nodes, host_prims, nodes, prims, tris, depth, scale, lost)
 
 
 def raw_bottom_up(dev, raw, n_raw: int, prim_order, prim_boxes, boxes_in_order: bool, rule,

@@ -113,7 +113,7 @@ def tri_blocks(tris: np.ndarray, scale: float = 1.0) -> np.ndarray:
     nb = (len(tris) + 7) // 8
     out = np.zeros((max(nb, 1) * 8, 3, 3), np.float32)
     out[:len(tris)] = tris
-    flat = np.flatnonzero(zero_area(tris))
+    flat = np.flatnonzero(zero_area(out[:len(tris)]))
     out[flat, 1:] = out[flat, :1]
     if scale != 1.0:
         out *= np.float32(scale)
@@ -146,27 +146,36 @@ def tri_scale(lo, hi) -> float:
 
 
 def too_small_to_hit(mesh: Mesh, s: float) -> np.ndarray:
-    """Faces that the float32 triangle test can never hit in units of s (tri_scale): its
-    determinant, the triangle's doubled area projected along the ray, is at most
-    sqrt(3) s^2 |e1 x e2| (the ray's dominant component is at least 1/sqrt(3) of it) and
-    then below float32's smallest normal, which the test rejects. Zero-area faces are
-    left out (never hit anyway). A host pass (float64): bvh.build runs it only for
-    scaled scenes (s != 1), where one far triangle can shrink all the others below it."""
+    """Faces that the float32 triangle test can never hit in units of s (tri_scale)
+    although they have an edge: its determinant, the triangle's doubled area projected
+    along the ray, is at most sqrt(3) |e1 x e2| <= 3 x the largest cross component (the
+    ray's dominant component is at least 1/sqrt(3) of it), here below float32's smallest
+    normal, which the test rejects. On the host, for one-leaf scenes; builds count them
+    on the device (count_too_small, kernels/geometry.cl, the same rule in float)."""
     if mesh.n_faces == 0:
         return np.zeros(0, bool)
-    tri = mesh.triangles().astype(np.float64)
-    twice_area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    return (twice_area > 0) & (np.sqrt(3.0) * s * s * twice_area < 2.0 ** -126)
+    tri = mesh.triangles().astype(np.float64) * s
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    edge = (e1 != 0).any(axis=1) | (e2 != 0).any(axis=1)
+    return edge & (3.0 * np.abs(np.cross(e1, e2)).max(axis=1) < 2.0 ** -126)
 
 
-def warn_too_small(mesh: Mesh, s: float):
-    """RuntimeWarning naming the faces too_small_to_hit finds in a scaled scene."""
-    if s == 1.0:
-        return
-    lost = np.flatnonzero(too_small_to_hit(mesh, s))
-    if len(lost):
-        warnings.warn(f"mesh: {len(lost)} of {mesh.n_faces} faces are too small to be hit at "
-                      f"this scene's size (first: face {lost[0]}): the float32 triangle test "
+def count_too_small(dev: Device, tri8, n: int, timer: Timer) -> tuple[int, int]:
+    """(how many, the first's leaf position) of tri8's triangles too_small_to_hit finds:
+    one launch and an 8-byte read, for scaled scenes only."""
+    out = dev.to_device(np.array([0, 0xFFFFFFFF], np.uint32))
+    dev.run(dev.kernels("geometry.cl")["count_too_small"], n, tri8, n, out, timer=timer,
+            stage="finalize")
+    count, first = dev.read(out, np.uint32, 2)
+    return int(count), int(first)
+
+
+def warn_too_small(count: int, first_face: int, n_faces: int, s: float):
+    """RuntimeWarning for `count` faces too small to be hit in units of s (first_face:
+    the first of them), raised from bvh.build for its caller."""
+    if count:
+        warnings.warn(f"mesh: {count} of {n_faces} faces are too small to be hit at this "
+                      f"scene's size (first: face {first_face}): the float32 triangle test "
                       f"runs in units of {s:g} (tri_scale, set by the largest coordinate so "
                       f"that far hits do not overflow), where their determinant underflows",
                       RuntimeWarning, stacklevel=3)

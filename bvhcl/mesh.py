@@ -75,11 +75,12 @@ def zero_area(tris: np.ndarray) -> np.ndarray:
     each corner in turn (Mesh.degenerate_mask; kernels/bvh.h zero_area is the same
     test on the device)."""
     tri = np.asarray(tris, np.float64)
-    area = np.zeros(len(tri), bool)
-    for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-        cross = np.cross(tri[:, b] - tri[:, a], tri[:, c] - tri[:, a])
-        area |= np.any(cross != 0, axis=1)
-    return ~area
+    zero = np.ones(len(tri), bool)
+    for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):   # the later corners: where still 0
+        rest = np.flatnonzero(zero)
+        t = tri[rest]
+        zero[rest] = ~np.any(np.cross(t[:, b] - t[:, a], t[:, c] - t[:, a]) != 0, axis=1)
+    return zero
 
 
 def as_mesh(obj, faces=None) -> Mesh:
@@ -115,8 +116,9 @@ def as_mesh(obj, faces=None) -> Mesh:
 def _vertices_faces_pair(obj: list):
     """A two-item list read as [vertices, faces] when it can only be that: two (k, 3)
     arrays, unless both are (3, 3), which is also two triangles; then float vertices
-    with integer faces are the pair, anything else the two triangles (an (n, 3, 3) list,
-    integer corners included). None: not a pair (the caller goes on)."""
+    with faces given as an integer numpy array are the pair, anything else the two
+    triangles (an (n, 3, 3) nested list, integer corners included). None: not a pair
+    (the caller goes on)."""
     try:
         a, b = np.asarray(obj[0]), np.asarray(obj[1])
     except ValueError:
@@ -125,7 +127,8 @@ def _vertices_faces_pair(obj: list):
         return None
     if a.shape != (3, 3) or b.shape != (3, 3):
         return a, b
-    if np.issubdtype(b.dtype, np.integer) and np.issubdtype(a.dtype, np.floating):
+    if (isinstance(obj[1], np.ndarray) and np.issubdtype(b.dtype, np.integer)
+            and np.issubdtype(a.dtype, np.floating)):
         return a, b
     return None
 

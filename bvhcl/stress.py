@@ -666,12 +666,12 @@ def main(argv=None) -> int:
     p.add_argument("--small", action="store_true", help="test-sized scenes")
     p.add_argument("--cases", default=None, help="comma-separated case names (default all)")
     p.add_argument("--methods", default=None, help="comma-separated builders (default all)")
-    from .cli import positive_int
+    from .cli import DEVICE_HELP, device_spec, positive_int
     p.add_argument("--rays", type=positive_int, default=20_000, help="agreement rays per case")
     p.add_argument("--watertight-rays", type=positive_int, default=10_000_000,
                    help="watertight rays in total, split over the closed cases")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default=None)
+    p.add_argument("--device", type=device_spec, default=None, help=DEVICE_HELP)
     a = p.parse_args(argv)
     all_cases = cases(small=a.small)
     if a.cases:
@@ -686,13 +686,14 @@ def main(argv=None) -> int:
     if unknown:
         p.error(f"unknown method(s) {', '.join(sorted(unknown))}; have "
                 + ", ".join(bvhcl.methods()))
+    device = bvhcl.get_device(a.device)       # a bad --device: one error line, not a row each
     n_closed = max(1, sum(c.closed for c in all_cases))
     per_case_wt = max(1000, a.watertight_rays // n_closed)
     rows = []
     t0 = time.perf_counter()
     for c in all_cases:
         print(f"{c.name} ...", file=sys.stderr, flush=True)
-        rows += run_case(c, methods, a.rays, per_case_wt, a.seed, a.device,
+        rows += run_case(c, methods, a.rays, per_case_wt, a.seed, device,
                          log=lambda s: print(s, file=sys.stderr, flush=True))
     print(format_table(rows))
     print()

@@ -443,11 +443,10 @@ def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int
         items = (n + PACKET - 1) // PACKET
     else:
         k, items = dev.kernels("traverse_wide.cl", **defines)["trace_wide"], n
-    if local > 64:              # within the device's limit; a kernel may have a lower one
-        limit = k.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, dev.cl_device)
-        if local > limit:
-            raise ValueError(f"local_size: {local} is more than this kernel's largest "
-                             f"work-group on {dev.name}, {limit}")
+    limit = k.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, dev.cl_device)
+    if local > limit:           # within the device's limit, a kernel may have a lower one
+        raise ValueError(f"local_size: {local} is more than this kernel's largest "
+                         f"work-group on {dev.name}, {limit}")
     ob, db, tmin_b, tmax_b = ray_buffers(dev, o, d, tmin_a, tmax_a)
     out = result_buffers(dev, n, count_steps)
     ev = dev.run(k, items, nodes_buf, n_nodes, tri8_buf, float(tri_scale), prims_buf, ob, db, n,

@@ -1,6 +1,7 @@
 /* Scene analysis: per-face flags reduced by the host's scan. */
 #pragma OPENCL FP_CONTRACT OFF
 #include "bvh.h"
+#include "degenerate.h"
 
 /* 1 for faces the traversal can never hit (bvhcl.Mesh.degenerate_mask): repeated
  * indices or zero area (bvh.h zero_area; traversal reads such a face as a point). */

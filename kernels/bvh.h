@@ -133,47 +133,6 @@ inline float4 load_point(global const float *p, uint i)
     return (float4)(p[0], p[1], p[2], 0.0f);
 }
 
-#ifdef cl_khr_fp64
-#pragma OPENCL EXTENSION cl_khr_fp64 : enable
-/* (q - p) x (r - p) is exactly zero, in double: float corners' differences are exact
- * there, as in the host's test (numpy in float64, no fused multiply-adds). */
-inline bool cross_is_zero(float4 p, float4 q, float4 r)
-{
-#pragma OPENCL FP_CONTRACT OFF
-    double ux = (double)q.x - (double)p.x, uy = (double)q.y - (double)p.y;
-    double uz = (double)q.z - (double)p.z, vx = (double)r.x - (double)p.x;
-    double vy = (double)r.y - (double)p.y, vz = (double)r.z - (double)p.z;
-    return uy * vz - uz * vy == 0.0 && uz * vx - ux * vz == 0.0 && ux * vy - uy * vx == 0.0;
-}
-#else
-inline bool cross_is_zero(float4 p, float4 q, float4 r)
-{
-#pragma OPENCL FP_CONTRACT OFF
-    float4 u = q - p, v = r - p;
-    return u.y * v.z - u.z * v.y == 0.0f && u.z * v.x - u.x * v.z == 0.0f &&
-           u.x * v.y - u.y * v.x == 0.0f;
-}
-#endif
-
-/* Zero area as bvhcl.Mesh.degenerate_mask decides it (on devices without double, in
- * float): the edges' cross product vanishes from each corner in turn (from one corner
- * alone, rounding can lose a coordinate far smaller than the others). Repeated
- * corners are zero area too. */
-inline bool zero_area(float4 a, float4 b, float4 c)
-{
-    return cross_is_zero(a, b, c) && cross_is_zero(b, c, a) && cross_is_zero(c, a, b);
-}
-
-/* The corners a traversal reads for a triangle: a zero-area one collapsed to its first
- * corner, where the watertight test's U, V and W are exactly 0 for every ray, so it is
- * never hit (as given, collinear corners can round to a sliver after the ray's shear
- * and be hit). Boxes keep the corners as given. */
-inline void traced_corners(float4 *a, float4 *b, float4 *c)
-{
-    if (zero_area(*a, *b, *c)) *b = *c = *a;
-}
-
-
 inline uint3 load_face(global const uint *f, uint i)
 {
     f += 3 * (size_t)i;

@@ -1,5 +1,6 @@
 /* Triangle bounds, centroids, reductions and the leaf-ordered triangle array. */
 #include "bvh.h"
+#include "degenerate.h"
 
 kernel void prim_bounds(global const float *vertices, global const uint *faces, uint n,
                         global Box *boxes, global float4 *centroids)
@@ -218,4 +219,26 @@ kernel void scale_rows(global float8 *rows, uint n, float s)
 {
     uint i = get_global_id(0);
     if (i < n) rows[i] *= s;
+}
+
+/* Triangles of tri8 (in its units, after scale_rows) that the watertight test can never
+ * hit although they have an edge: its determinant is at most sqrt(3) |e1 x e2| <= 3 x
+ * the largest cross component, here below FLT_MIN as float computes it (tiny detail
+ * in a scaled scene). out[0] += how many, out[1] = min(out[1], the first's position). */
+kernel void count_too_small(global const float *tri8, uint n, global uint *out)
+{
+    uint k = get_global_id(0);
+    if (k >= n) return;
+    float c[9];
+    for (uint j = 0; j < 9; ++j) c[j] = tri8[tri8_at(k, j / 3, (int)(j % 3))];
+    float ux = c[3] - c[0], uy = c[4] - c[1], uz = c[5] - c[2];
+    float vx = c[6] - c[0], vy = c[7] - c[1], vz = c[8] - c[2];
+    float nx = uy * vz - uz * vy, ny = uz * vx - ux * vz, nz = ux * vy - uy * vx;
+    nx = nx < 0.0f ? -nx : nx; ny = ny < 0.0f ? -ny : ny; nz = nz < 0.0f ? -nz : nz;
+    float big = OP_MAX(nx, OP_MAX(ny, nz));
+    bool edge = ux != 0.0f || uy != 0.0f || uz != 0.0f || vx != 0.0f || vy != 0.0f || vz != 0.0f;
+    if (edge && 3.0f * big < FLT_MIN) {
+        atomic_inc(out);
+        atomic_min(out + 1, k);
+    }
 }

@@ -9,6 +9,7 @@
  * a full one does. Triangles are read through the faces in leaf order (faces[prim_ids],
  * kept by the host): one sequential read per slot instead of a random one. */
 #include "bvh.h"
+#include "degenerate.h"
 #include "handoff.h"
 
 /* Leaves up to this size run a fixed-trip loop, which PoCL vectorises across

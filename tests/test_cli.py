@@ -15,13 +15,16 @@ def test_devices():
     assert r.returncode == 0 and "pthread" in r.stdout
 
 
-def test_device_index_is_the_listed_one():
+def test_device_index_is_the_listed_one(tmp_path):
     """--device N picks line [N] of `bvhcl devices` (a bare number once meant pyopencl's
     platform N, which lists Oclgrind first here)."""
+    from bvhcl import scenes
+    small, mesh = tmp_path / "small.obj", scenes.icosphere(1)
+    small.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in mesh.vertices) +
+                     "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in mesh.faces))
     listed = run("devices").stdout.splitlines()
     for i, line in enumerate(listed[:2]):
-        r = run("build", "--method", "midpoint",
-                "--device", str(i))
+        r = run("build", str(small), "--method", "midpoint", "--device", str(i))
         assert r.returncode == 0, r.stderr
         name = line.split("] ", 1)[1].split("  (")[0]
         assert f"device {name}" in r.stdout, (line, r.stdout)
@@ -54,6 +57,7 @@ def test_bad_input_is_one_error_line(tmp_path):
              (("build", "--leaf-size", "0"), "leaf_size: expected an integer"),
              (("build", "--device", "99"), "index 99 out of range"),
              (("build", "--device", "0:99"), "no such platform:device"),
+             (("stress", "--small", "--cases", "flat", "--device", "99"), "index 99 out of range"),
              (("build", "--runs", "0"), "expected an integer >= 1"),
              (("build", "--out", str(tmp_path / "no_dir" / "x.npz")), "cannot write"),
              (("trace", "--n", "-5"), "expected an integer >= 1"),

@@ -126,6 +126,8 @@ def test_vertices_faces_list_and_triangle_list():
     f4 = np.array([[0, 1, 2], [1, 2, 3], [0, 2, 3], [0, 1, 3]])
     assert as_mesh([v4, f4]).n_faces == 4 and as_mesh([v4, f3[:2]]).n_faces == 2
     assert as_mesh([v3, v3 + 1]).n_faces == 2              # two float triangles stay two
+    # nested lists are triangles, even when one triangle's corners are all integers
+    assert as_mesh([[[0.5, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 0, 1], [1, 0, 1], [0, 1, 1]]]).n_faces == 2
 
 
 def test_mesh_arrays_are_read_only():

@@ -293,16 +293,21 @@ def test_detail_lost_to_a_far_triangle_is_warned(far, lost):
     V = np.vstack([sph.vertices, [[far, far, -far], [far, 0.9 * far, -far], [0.9 * far, far, -far]]])
     F = np.vstack([sph.faces, [[len(sph.vertices), len(sph.vertices) + 1, len(sph.vertices) + 2]]])
     mesh = bvhcl.Mesh(V.astype(np.float64), F)
+    # the one-leaf path (no kernel: the host's test) on two of the sphere's faces
+    few = bvhcl.Mesh(V.astype(np.float64), F[[0, 1, -1]])
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         bvh = bvhcl.build(mesh)
-        bvhcl.build(mesh, leaf_size=64)                  # the one-leaf path too
+        bvhcl.build(few)
     msgs = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
     o, d = rays.random_rays(sph, 2000, seed=5)
     hits = (bvh.intersect(o, d).prim >= 0).sum()
     if lost:
-        assert len(msgs) == 2 and f"{sph.n_faces} of {mesh.n_faces} faces" in msgs[0]
-        assert hits == 0
+        assert len(msgs) == 2 and hits == 0
+        assert f"{sph.n_faces} of {mesh.n_faces} faces" in msgs[0] and "2 of 3 faces" in msgs[1]
+        assert "(first: face 0)" in msgs[1]
+        first = int(msgs[0].split("first: face ")[1].split(")")[0])   # a sphere face
+        assert first < sph.n_faces
     else:
         assert msgs == [] and hits > 1000
 
