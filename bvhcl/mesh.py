@@ -70,16 +70,21 @@ class Mesh:
         return f"<bvhcl.Mesh {len(self.vertices)} vertices, {len(self.faces)} faces>"
 
 
+ZERO_AREA_CHUNK = 1 << 16
+
+
 def zero_area(tris: np.ndarray) -> np.ndarray:
     """Triangles (n, 3, 3) whose edges' cross product, in float64, is exactly zero from
     each corner in turn (Mesh.degenerate_mask; kernels/bvh.h zero_area is the same
     test on the device)."""
-    tri = np.asarray(tris, np.float64)
-    zero = np.ones(len(tri), bool)
-    for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):   # the later corners: where still 0
-        rest = np.flatnonzero(zero)
-        t = tri[rest]
-        zero[rest] = ~np.any(np.cross(t[:, b] - t[:, a], t[:, c] - t[:, a]) != 0, axis=1)
+    zero = np.ones(len(tris), bool)
+    for s in range(0, len(tris), ZERO_AREA_CHUNK):     # small temporaries, reused
+        part = zero[s:s + ZERO_AREA_CHUNK]
+        tri = np.asarray(tris[s:s + ZERO_AREA_CHUNK], np.float64)
+        for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):   # later corners: where still 0
+            rest = np.flatnonzero(part)
+            t = tri[rest]
+            part[rest] = ~np.any(np.cross(t[:, b] - t[:, a], t[:, c] - t[:, a]) != 0, axis=1)
     return zero
 
 
