@@ -108,7 +108,7 @@ def tri_blocks(tris: np.ndarray, scale: float = 1.0) -> np.ndarray:
     (kernels/bvh.h tri8_at): per block of 8 triangles 9 rows of 8 lanes, v0x v0y v0z
     v1x ... v2z (36 bytes a triangle; padding lanes 0), so a leaf is tested 8 triangles
     at a time with float8 operations; times `scale` (the tree's tri_scale). Zero-area
-    triangles collapse to their first corner, as on the device (kernels/bvh.h
+    triangles collapse to their first corner, as on the device (kernels/degenerate.h
     traced_corners): then never hit."""
     nb = (len(tris) + 7) // 8
     out = np.zeros((max(nb, 1) * 8, 3, 3), np.float32)

@@ -75,7 +75,7 @@ ZERO_AREA_CHUNK = 1 << 16
 
 def zero_area(tris: np.ndarray) -> np.ndarray:
     """Triangles (n, 3, 3) whose edges' cross product, in float64, is exactly zero from
-    each corner in turn (Mesh.degenerate_mask; kernels/bvh.h zero_area is the same
+    each corner in turn (Mesh.degenerate_mask; kernels/degenerate.h zero_area is the same
     test on the device)."""
     zero = np.ones(len(tris), bool)
     for s in range(0, len(tris), ZERO_AREA_CHUNK):     # small temporaries, reused

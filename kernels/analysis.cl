@@ -4,7 +4,8 @@
 #include "degenerate.h"
 
 /* 1 for faces the traversal can never hit (bvhcl.Mesh.degenerate_mask): repeated
- * indices or zero area (bvh.h zero_area; traversal reads such a face as a point). */
+ * indices or zero area (degenerate.h zero_area; traversal reads such a face as a
+ * point). */
 kernel void degenerate_flags(global const float *vertices, global const uint *faces, uint n,
                              global uint *flags)
 {
