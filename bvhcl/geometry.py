@@ -103,18 +103,21 @@ def tri8_bytes(n: int) -> int:
     return 288 * max(1, (n + 7) // 8)
 
 
-def tri_blocks(tris: np.ndarray, scale: float = 1.0) -> np.ndarray:
+def tri_blocks(tris: np.ndarray, scale: float = 1.0, flatten: bool = True) -> np.ndarray:
     """Leaf-ordered triangles (n, 3, 3) in the device layout both traversals read
     (kernels/bvh.h tri8_at): per block of 8 triangles 9 rows of 8 lanes, v0x v0y v0z
     v1x ... v2z (36 bytes a triangle; padding lanes 0), so a leaf is tested 8 triangles
-    at a time with float8 operations; times `scale` (the tree's tri_scale). Zero-area
-    triangles collapse to their first corner, as on the device (kernels/degenerate.h
-    traced_corners): then never hit."""
+    at a time with float8 operations; times `scale` (the tree's tri_scale). With
+    flatten, zero-area triangles collapse to their first corner, as the device's own
+    gathers do where it has doubles (kernels/degenerate.h traced_corners): then never
+    hit; the caller passes the device's has_fp64, so that a loaded tree traces as a
+    built one."""
     nb = (len(tris) + 7) // 8
     out = np.zeros((max(nb, 1) * 8, 3, 3), np.float32)
     out[:len(tris)] = tris
-    flat = np.flatnonzero(zero_area(out[:len(tris)]))
-    out[flat, 1:] = out[flat, :1]
+    if flatten:
+        flat = np.flatnonzero(zero_area(out[:len(tris)]))
+        out[flat, 1:] = out[flat, :1]
     if scale != 1.0:
         out *= np.float32(scale)
     return np.ascontiguousarray(out.reshape(-1, 8, 9).transpose(0, 2, 1))

@@ -54,7 +54,8 @@ class DeviceSyncedNodes:
         dev = get_device(device) if device is not None else (self._device or get_device())
         if self._buffers is None or dev is not self._device:
             self._buffers = (dev.to_device(self.nodes),
-                             dev.to_device(tri_blocks(self._leaf_triangles(), self.tri_scale)),
+                             dev.to_device(tri_blocks(self._leaf_triangles(), self.tri_scale,
+                                                        dev.has_fp64)),
                              dev.to_device(self.prim_ids))
             self._device = dev
         self._follow_tri_scale(dev)
@@ -86,7 +87,7 @@ class DeviceSyncedNodes:
         if scale == self.tri_scale:
             return
         nodes_buf, _, prims_buf = self._buffers
-        tris = dev.to_device(tri_blocks(self._leaf_triangles(), scale))
+        tris = dev.to_device(tri_blocks(self._leaf_triangles(), scale, dev.has_fp64))
         self._buffers = (nodes_buf, tris, prims_buf)
         self.tri_scale = scale
         st = getattr(self, "_refit_state", None)
