@@ -15,9 +15,11 @@
  * right centroid bounds, which emit_children merges into the children's bounds.
  *
  * Small-node phase: build_small builds a whole subtree (<= the small threshold) in one
- * work-item with an explicit stack, binning and partitioning in place: a sequential
- * loop per node, which is what a CPU runs fastest. Its nodes wait in scratch until
- * place_small numbers them (a scan over the subtrees' node counts).
+ * work-item with an explicit stack: a sequential loop per node, which is what a CPU
+ * runs fastest. Each node's records are binned, then partitioned stably from one
+ * record buffer into the other (the same ping-pong as the large phase), leaves end in
+ * the first. Its nodes wait in scratch until place_small numbers them (a scan over
+ * the subtrees' node counts).
  *
  * Costs are unnormalised: split = C_t*A + C_i*(A_L*N_L + A_R*N_R), leaf = C_i*N*A. */
 #include "bvh.h"
@@ -73,24 +75,35 @@ inline uint4 bins_of(float4 c, float4 lo, float4 scale, uint nbins)
     return as_uint4(k) + (uint4)(0, nbins, 2 * nbins, 0);
 }
 
+/* One record into bins (bin_records). */
+ALWAYS_INLINE void bin_record(Box x, float4 clo, float4 s, uint nb, Box *bins)
+{
+    const float4 one = (float4)(0.0f, 0.0f, 0.0f, 1.0f);
+    uint4 kk = bins_of(centre(x), clo, s, nb);
+    x.lo.w = 0.0f; x.hi.w = 0.0f;
+    bins[kk.x].lo = vmin4(bins[kk.x].lo, x.lo); bins[kk.x].hi = vmax4(bins[kk.x].hi, x.hi) + one;
+    bins[kk.y].lo = vmin4(bins[kk.y].lo, x.lo); bins[kk.y].hi = vmax4(bins[kk.y].hi, x.hi) + one;
+    bins[kk.z].lo = vmin4(bins[kk.z].lo, x.lo); bins[kk.z].hi = vmax4(bins[kk.z].hi, x.hi) + one;
+}
+
 /* Records [b, e) into bins[0, 3 nb): nb bins per axis over centroid bounds from clo
  * (scale s, axis_scale), each bin's count in hi.w (exact below 2^24). Shared by the
- * large phase's tasks and the small subtrees. (Two interleaved bin sets, against the
- * chains of consecutive records in the same bin: 1.0-1.1x slower here.) */
+ * large phase's tasks and the small subtrees. Neighbouring records mostly fall into
+ * the same bins, and each update of a bin waits for the one before: the two halves of
+ * the range go in turn, as records far apart mostly fall into different bins, so two
+ * chains of updates overlap. (Two interleaved bin sets: 1.0-1.1x slower; counts in
+ * an array of their own: slower.) */
 ALWAYS_INLINE void bin_records(global const Box *boxes, uint b, uint e, float4 clo, float4 s,
                                uint nb, Box *bins)
 {
-    const float4 one = (float4)(0.0f, 0.0f, 0.0f, 1.0f);
     Box em = box_empty();
     for (uint k = 0; k < 3 * nb; ++k) bins[k] = em;
-    for (uint p = b; p < e; ++p) {
-        Box x = boxes[p];
-        uint4 kk = bins_of(centre(x), clo, s, nb);
-        x.lo.w = 0.0f; x.hi.w = 0.0f;
-        bins[kk.x].lo = vmin4(bins[kk.x].lo, x.lo); bins[kk.x].hi = vmax4(bins[kk.x].hi, x.hi) + one;
-        bins[kk.y].lo = vmin4(bins[kk.y].lo, x.lo); bins[kk.y].hi = vmax4(bins[kk.y].hi, x.hi) + one;
-        bins[kk.z].lo = vmin4(bins[kk.z].lo, x.lo); bins[kk.z].hi = vmax4(bins[kk.z].hi, x.hi) + one;
+    uint h = (e - b) / 2;
+    for (uint p = b; p < b + h; ++p) {
+        bin_record(boxes[p], clo, s, nb, bins);
+        bin_record(boxes[p + h], clo, s, nb, bins);
     }
+    if ((e - b) & 1u) bin_record(boxes[e - 1], clo, s, nb, bins);
 }
 
 /* The task of work-item g in a launch of a power-of-two size: g with its bits reversed.
@@ -330,9 +343,9 @@ SORT_KEYS(sort_keys, )       /* sort_keys.h, over private arrays */
  * between consecutive centroids along each axis with extent (s != 0), as the sweep
  * builder evaluates them, ties between equal centroids broken by position. Cost and
  * tie rule as the binned evaluation. Returns the axis (AXIS_MEDIAN if no axis has
- * extent) and marks left[i] for the records that go left. */
+ * extent), marks left[i] for the records that go left and counts them in *n_left. */
 inline uint exact_split(global const Box *boxes, uint m, float4 s, float area_scale,
-                        float *best_cost, uchar *left)
+                        float *best_cost, uchar *left, uint *n_left)
 {
     ulong keys[EXACT_MAX], tmp[EXACT_MAX];
     float right_area[EXACT_MAX];
@@ -358,7 +371,7 @@ inline uint exact_split(global const Box *boxes, uint m, float4 s, float area_sc
             if (better(c, imb, a_best, a_imb)) { a_best = c; a_imb = imb; a_split = k; }
         }
         if (better(a_best, a_imb, best, best_imb)) {
-            best = a_best; best_imb = a_imb; axis = a;
+            best = a_best; best_imb = a_imb; axis = a; *n_left = a_split;
             for (uint k = 0; k < m; ++k) left[(uint)key[k]] = k < a_split;
         }
     }
@@ -366,12 +379,22 @@ inline uint exact_split(global const Box *boxes, uint m, float4 s, float area_sc
     return axis;
 }
 
-/* budget: exact-split work left to this node's subtree (primitives, see build_small) */
-typedef struct { uint slot, begin, end, depth, budget; float4 clo, chi; } Entry;
+/* budget: exact-split work left to this node's subtree (primitives, see build_small);
+ * in: which buffer holds the node's records (0: boxes, 1: boxes1) */
+typedef struct { uint slot, begin, end, depth, budget, in; float4 clo, chi; } Entry;
+
+/* A leaf's records end in boxes (finalize streams them from there). */
+inline uint2 small_leaf(global Box *boxes, global const Box *boxes1, uint in, uint b, uint m)
+{
+    if (in)
+        for (uint p = b; p < b + m; ++p) boxes[p] = boxes1[p];
+    return (uint2)(RAW_LEAF | b, m);
+}
 
 kernel void build_small(uint ns, global const uint *sm_node, global const uint *sm_begin,
                         global const uint *sm_end, global const Box *sm_cb,
                         global const uint *sm_info, global Box *boxes, global Box *boxes1,
+                        global uint2 *slots,
                         global uint *prim_order, uint leaf_size, uint max_leaf_size,
                         float trav_cost, float isect_cost, uint depth_guard,
                         global const Box *root, float exact_frac, float exact_density,
@@ -381,16 +404,14 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
     if (w >= ns) return;
     uint rb = sm_begin[w], re = sm_end[w];
     uint info = sm_info[w];   /* bit 0: the range's records are in boxes1; above: depth */
-    if (info & 1u)            /* all final records in boxes: finalize streams them */
-        for (uint p = rb; p < re; ++p) boxes[p] = boxes1[p];
-    /* Local node slots: 0 is the subtree root, 1.. its descendants (< 2m in all). They
-     * live in boxes1's 32m bytes of this range, which nothing reads any more. */
-    global uint2 *loc = (global uint2 *)(boxes1 + rb);
+    /* Local node slots: 0 is the subtree root, 1.. its descendants (< 2m in all). */
+    global uint2 *loc = slots + 2 * (size_t)rb;
     uint used = 1;
     Entry stack[STACK];
     uint sp = 0;
     Box rcb = sm_cb[w];
     stack[sp].slot = 0; stack[sp].begin = rb; stack[sp].end = re; stack[sp].depth = info >> 1;
+    stack[sp].in = info & 1u;
     stack[sp].clo = rcb.lo; stack[sp].chi = rcb.hi; ++sp;
     Box bins[3 * BINS];
     uint cnt[3 * BINS];
@@ -404,17 +425,19 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
     while (sp) {
         Entry en = stack[--sp];
         uint b = en.begin, e = en.end, m = e - b;
-        if (m <= leaf_size) { loc[en.slot] = (uint2)(RAW_LEAF | b, m); continue; }
+        /* records are partitioned from one buffer into the other, level by level */
+        global Box *in = en.in ? boxes1 : boxes, *out = en.in ? boxes : boxes1;
+        if (m <= leaf_size) { loc[en.slot] = small_leaf(boxes, boxes1, en.in, b, m); continue; }
         Box cb; cb.lo = en.clo; cb.hi = en.chi;
         /* Fewer bins in small nodes (max(4, m/4) below 4*BINS primitives): evaluating
          * the bins would otherwise cost more than binning, at no measurable quality. */
         uint nb = m / 4 > 4 ? m / 4 : 4;
         nb = nb < BINS ? nb : BINS;
         float4 s = axis_scale(cb, nb);
-        bin_records(boxes, b, e, cb.lo, s, nb, bins);
+        bin_records(in, b, e, cb.lo, s, nb, bins);
         for (uint k = 0; k < 3 * nb; ++k) cnt[k] = (uint)bins[k].hi.w;
         float best = INFINITY, parent_area = 0.0f;
-        uint best_imb = 0xFFFFFFFFu, axis = AXIS_MEDIAN, split = 0;
+        uint best_imb = 0xFFFFFFFFu, axis = AXIS_MEDIAN, split = 0, n_left = 0;
         for (uint a = 0; a < 3; ++a) {
             if (axis_of(s, a) == 0.0f) continue;
             const Box *ab = bins + a * nb;
@@ -435,7 +458,9 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
                 if (nl == 0 || nl == m) continue;
                 float c = scaled_area(left.lo, left.hi, area_scale) * (float)nl + right_area[k] * (float)(m - nl);
                 uint imb = 2 * nl > m ? 2 * nl - m : m - 2 * nl;
-                if (better(c, imb, best, best_imb)) { best = c; best_imb = imb; axis = a; split = k; }
+                if (better(c, imb, best, best_imb)) {
+                    best = c; best_imb = imb; axis = a; split = k; n_left = nl;
+                }
             }
         }
         /* Few primitives spread over a large area: the split decides much of the tree's
@@ -447,63 +472,56 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
                     parent_area >= per_prim * (float)m && m <= budget;
         if (exact) {
             float ex_best;
-            uint ex_axis = exact_split(boxes + b, m, s, area_scale, &ex_best, left);
+            uint ex_left;
+            uint ex_axis = exact_split(in + b, m, s, area_scale, &ex_best, left, &ex_left);
             budget -= m;
             /* costs that overflow (areas near FLT_MAX) decide nothing: keep the bins' */
-            if (ex_best < INFINITY) { axis = ex_axis; best = ex_best; } else exact = 0;
+            if (ex_best < INFINITY) { axis = ex_axis; best = ex_best; n_left = ex_left; }
+            else exact = 0;
         }
         if (axis != AXIS_MEDIAN && m <= max_leaf_size &&
             trav_cost * parent_area + isect_cost * best >= isect_cost * (float)m * parent_area) {
-            loc[en.slot] = (uint2)(RAW_LEAF | b, m);
+            loc[en.slot] = small_leaf(boxes, boxes1, en.in, b, m);
             continue;
         }
         if (en.depth >= depth_guard) axis = AXIS_MEDIAN;
-        uint mid;
+        uint mid, child_in = en.in;
         Box lcb = cb, rcb2 = cb;
         if (axis == AXIS_MEDIAN) {
-            /* All centroids coincide (or the depth guard fired): object median. */
-            if (m <= max_leaf_size) { loc[en.slot] = (uint2)(RAW_LEAF | b, m); continue; }
+            /* All centroids coincide (or the depth guard fired): object median, the
+             * records stay where they are. */
+            if (m <= max_leaf_size) { loc[en.slot] = small_leaf(boxes, boxes1, en.in, b, m); continue; }
             mid = b + m / 2;
             if (en.depth >= depth_guard) {   /* halves of unequal centroids: exact bounds */
                 lcb = box_empty(); rcb2 = box_empty();
                 for (uint p = b; p < e; ++p) {
-                    float4 c = centre(boxes[p]);
+                    float4 c = centre(in[p]);
                     if (p < mid) { lcb.lo = vmin4(lcb.lo, c); lcb.hi = vmax4(lcb.hi, c); }
                     else         { rcb2.lo = vmin4(rcb2.lo, c); rcb2.hi = vmax4(rcb2.hi, c); }
                 }
             }
         } else {
+            /* Stable, out of place and without branches: the left count is known (the
+             * bins' or the exact split's), so every record has its slot. (The in-place
+             * Hoare partition this replaces mispredicted most of its branches.) */
             float lo = axis_of(cb.lo, axis), sc = axis_of(s, axis);
             lcb = box_empty(); rcb2 = box_empty();
-            uint l = b, r = e;   /* Hoare, in place: [b, l) left, [r, e) right */
-            for (;;) {
-                float4 cl = (float4)(0.0f), cr = (float4)(0.0f);
-                while (l < r) {
-                    cl = centre(boxes[l]);
-                    if (exact ? !left[l - b] : bin_of(axis_of(cl, axis), lo, sc, nb) >= split)
-                        break;
-                    lcb.lo = vmin4(lcb.lo, cl); lcb.hi = vmax4(lcb.hi, cl);
-                    ++l;
-                }
-                while (l < r) {
-                    cr = centre(boxes[r - 1]);
-                    if (exact ? left[r - 1 - b] : bin_of(axis_of(cr, axis), lo, sc, nb) < split)
-                        break;
-                    rcb2.lo = vmin4(rcb2.lo, cr); rcb2.hi = vmax4(rcb2.hi, cr);
-                    --r;
-                }
-                if (l >= r) break;
-                /* [l] belongs right, [r - 1] left: swap them */
-                --r;
-                Box bl = boxes[l];
-                boxes[l] = boxes[r];
-                boxes[r] = bl;
-                if (exact) { uchar t = left[l - b]; left[l - b] = left[r - b]; left[r - b] = t; }
-                lcb.lo = vmin4(lcb.lo, cr); lcb.hi = vmax4(lcb.hi, cr);
-                rcb2.lo = vmin4(rcb2.lo, cl); rcb2.hi = vmax4(rcb2.hi, cl);
-                ++l;
+            uint l = b, r = b + n_left;
+            for (uint p = b; p < e; ++p) {
+                Box x = in[p];
+                float4 c = centre(x);
+                uint go_left = exact ? left[p - b] : bin_of(axis_of(c, axis), lo, sc, nb) < split;
+                out[go_left ? l : r] = x;
+                l += go_left;
+                r += 1u - go_left;
+                int4 to_left = (int4)(-(int)go_left);
+                lcb.lo = to_left ? vmin4(lcb.lo, c) : lcb.lo;
+                lcb.hi = to_left ? vmax4(lcb.hi, c) : lcb.hi;
+                rcb2.lo = to_left ? rcb2.lo : vmin4(rcb2.lo, c);
+                rcb2.hi = to_left ? rcb2.hi : vmax4(rcb2.hi, c);
             }
-            mid = l;
+            mid = b + n_left;
+            child_in = 1u - en.in;
         }
         uint cs = used;
         used += 2;
@@ -512,10 +530,10 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
         uint right_budget = (uint)((ulong)budget * (e - mid) / m);
         stack[sp].slot = cs + 1; stack[sp].begin = mid; stack[sp].end = e;
         stack[sp].depth = en.depth + 1; stack[sp].clo = rcb2.lo; stack[sp].chi = rcb2.hi;
-        stack[sp].budget = right_budget; ++sp;
+        stack[sp].budget = right_budget; stack[sp].in = child_in; ++sp;
         stack[sp].slot = cs; stack[sp].begin = b; stack[sp].end = mid;
         stack[sp].depth = en.depth + 1; stack[sp].clo = lcb.lo; stack[sp].chi = lcb.hi;
-        stack[sp].budget = budget - right_budget; ++sp;
+        stack[sp].budget = budget - right_budget; stack[sp].in = child_in; ++sp;
     }
     for (uint p = rb; p < re; ++p) prim_order[p] = rec_id(boxes[p]);
     n_desc[w] = used - 1;      /* place_small copies the subtree once these are scanned */
@@ -526,12 +544,12 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
  * descendant counts of the subtrees before it. Deterministic numbering: finalize's
  * layout depends on raw numbering, so builds must not number by atomics. */
 kernel void place_small(uint ns, global const uint *sm_node, global const uint *sm_begin,
-                        global const Box *boxes1, global const uint *desc_first,
+                        global const uint2 *slots, global const uint *desc_first,
                         global const uint *n_desc, uint next_node, global uint2 *raw)
 {
     uint w = get_global_id(0);
     if (w >= ns) return;
-    global const uint2 *loc = (global const uint2 *)(boxes1 + sm_begin[w]);
+    global const uint2 *loc = slots + 2 * (size_t)sm_begin[w];
     uint base = next_node + desc_first[w] - 1;
     uint used = n_desc[w] + 1;
     for (uint k = 0; k < used; ++k) {

@@ -19,7 +19,11 @@ Two phases:
   ~50 less idle time). The work-items of a launch pick their task by spread_index so
   that the level's tasks, the first ones of the launch, spread over all cores.
 - small nodes (at most `small_max`, see _small_max): one work-item builds each whole
-  subtree sequentially and in place, all in one launch at the end. Nodes of fewer than
+  subtree sequentially, all in one launch at the end: each node's records are binned,
+  then partitioned stably and without branches into the other record buffer (the left
+  count is known from the bins; the in-place Hoare partition before mispredicted: small
+  phase 1.15x on icosphere(8)), and the two halves of a range are binned in turn (two
+  chains of bin updates overlap: 1.1x). Nodes of fewer than
   4 * bins primitives use max(4, N / 4) bins: evaluating 3 * bins candidates would cost
   more than binning the N primitives (SAH within ~0.5% on the meshes measured).
   A small node of at most EXACT_MAX primitives whose box has at least EXACT_AREA of
@@ -168,14 +172,15 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
     n_small, next_node = (int(c[0]) for c in dev.read_all((n_small, np.uint32, 1),
                                                           (next_node, np.uint32, 1)))
     n_desc = dev.empty(4 * n_small)
+    slots = dev.empty(16 * n)          # the subtrees' nodes (< 2 per primitive) until placed
     dev.run(ks["build_small"], n_small, n_small, *sm_bufs[:3], sm_cb, sm_bufs[3], rec[0], rec[1],
-            prim_order, policy.leaf_size, policy.max_leaf_size, ct, ci, DEPTH_GUARD, root_box,
+            slots, prim_order, policy.leaf_size, policy.max_leaf_size, ct, ci, DEPTH_GUARD, root_box,
             EXACT_AREA, float(EXACT_DENSITY / n), float(geom.area_scale), n_desc,
             local=1, timer=timer, stage="small")
     desc_first = dev.empty(4 * n_small)
     n_raw = next_node + exclusive_scan(dev, n_desc, n_small, out=desc_first, timer=timer,
                                        stage="small")
-    dev.run(ks["place_small"], n_small, n_small, sm_bufs[0], sm_bufs[1], rec[1], desc_first,
+    dev.run(ks["place_small"], n_small, n_small, sm_bufs[0], sm_bufs[1], slots, desc_first,
             n_desc, next_node, raw, timer=timer, stage="small")
     # rec[0] holds the boxes in leaf order (ids in lo.w, which finalize overwrites)
     return RawTree(raw, n_raw, prim_order, sah_collapse=False, boxes_in_order=rec[0],
