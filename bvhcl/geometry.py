@@ -244,6 +244,7 @@ def morton_codes(dev: Device, geom: Geometry, bits: int, timer: Timer, stage: st
     codes = dev.empty((8 if bits > 32 else 4) * n)
     ids = dev.empty(4 * n)
     lo = np.array([cb["lo"][0], cb["lo"][1], cb["lo"][2], 0], np.float32)
-    dev.run(ks["morton_codes"], n, geom.centroids, n, lo, rows[0], rows[1], rows[2], k,
+    lanes = 4 if bits > 32 else 8    # codes per work-item (kernels/geometry.cl MORTON_LANES)
+    dev.run(ks["morton_codes"], -(-n // lanes), geom.centroids, n, lo, rows[0], rows[1], rows[2], k,
             *[np.uint64(q) for q in max_q], codes, ids, timer=timer, stage=stage)
     return codes, ids

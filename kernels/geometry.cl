@@ -118,8 +118,21 @@ typedef ulong morton_t;
 typedef uint morton_t;
 #endif
 
+/* MORTON_LANES codes per work-item in explicit vectors: LLVM's cost model would not
+ * vectorise the scalar kernel over the work-items (17 ns per code on icosphere(8),
+ * scalar code with branches for the saturating conversion; now ~5x faster). Vectors
+ * stay within 256 bits: wider ones change the call ABI without AVX-512 and PoCL warns. */
+#if MORTON_BITS > 32
+#define MORTON_LANES 4
+typedef ulong4 codeL_t;
+typedef float4 floatL_t;
+typedef uint4 uintL_t;
+#define CONVERT_CODEL convert_ulong4
+#define VSTORE_L vstore4
+#define LANE_IDS ((uint4)(0, 1, 2, 3))
+#define CENTROID_LANES(c, s) ((float4)(c[0].s, c[1].s))      /* two centroids per c[k] */
 /* Bits 0..20 of x to bits 0, 3, 6, ..., 60. */
-inline ulong morton_spread3(ulong x)
+inline ulong4 morton_spread3(ulong4 x)
 {
     x &= 0x1FFFFFul;
     x = (x | x << 32) & 0x1F00000000FFFFul;
@@ -131,7 +144,7 @@ inline ulong morton_spread3(ulong x)
 }
 
 /* Bits 0..31 of x to bits 0, 2, 4, ..., 62. */
-inline ulong morton_spread2(ulong x)
+inline ulong4 morton_spread2(ulong4 x)
 {
     x &= 0xFFFFFFFFul;
     x = (x | x << 16) & 0x0000FFFF0000FFFFul;
@@ -141,20 +154,17 @@ inline ulong morton_spread2(ulong x)
     x = (x | x << 1) & 0x5555555555555555ul;
     return x;
 }
-
-/* Scalar arguments (no float4 values): LLVM's loop vectorizer, which PoCL runs over
- * the work-items, gives up on loops holding vector-typed values ("instruction return
- * type cannot be vectorized"), and this kernel is compute-bound. */
-inline ulong morton_quantise(float dx, float dy, float dz, float4 row, ulong max_q)
-{
-    float q = dx * row.x + dy * row.y + dz * row.z;
-    ulong v = convert_ulong_sat(q);
-    return OP_MIN(v, max_q);
-}
-
-#if MORTON_BITS <= 32
+#else
+#define MORTON_LANES 8
+typedef uint8 codeL_t;
+typedef float8 floatL_t;
+typedef uint8 uintL_t;
+#define CONVERT_CODEL convert_uint8
+#define VSTORE_L vstore8
+#define LANE_IDS ((uint8)(0, 1, 2, 3, 4, 5, 6, 7))
+#define CENTROID_LANES(c, s) ((float8)(c[0].s, c[1].s, c[2].s, c[3].s))
 /* 32-bit versions for the 30-bit codes: plain uint arithmetic, no 64-bit shifts. */
-inline uint morton_spread3_32(uint x)
+inline uint8 morton_spread3(uint8 x)
 {
     x &= 0x3FFu;
     x = (x | x << 16) & 0x030000FFu;
@@ -164,7 +174,7 @@ inline uint morton_spread3_32(uint x)
     return x;
 }
 
-inline uint morton_spread2_32(uint x)
+inline uint8 morton_spread2(uint8 x)
 {
     x &= 0xFFFFu;
     x = (x | x << 8) & 0x00FF00FFu;
@@ -173,45 +183,60 @@ inline uint morton_spread2_32(uint x)
     x = (x | x << 1) & 0x55555555u;
     return x;
 }
-
-inline uint morton_quantise_32(float dx, float dy, float dz, float4 row, uint max_q)
-{
-    float q = dx * row.x + dy * row.y + dz * row.z;
-    uint v = convert_uint_sat(q);
-    return OP_MIN(v, max_q);
-}
 #endif
 
+/* q = dot(c - lo, row) truncated and at most max_q. Rows put the far end just below
+ * 2^bits, so q fits the code type before the min; NaN and negatives become 0. */
+inline codeL_t morton_quantise(floatL_t dx, floatL_t dy, floatL_t dz, float4 row, ulong max_q)
+{
+    floatL_t q = dx * row.x + dy * row.y + dz * row.z;
+    q = q > (floatL_t)(0.0f) ? q : (floatL_t)(0.0f);
+    codeL_t v = CONVERT_CODEL(q);
+    return v < (codeL_t)(max_q) ? v : (codeL_t)(max_q);
+}
+
 /* n_axes live axes (0..3); max_q0..2: the largest quantised value per row. For 2 live
- * axes row 0 has one bit fewer than row 1 when the total is odd (63 = 31 + 32). */
+ * axes row 0 has one bit fewer than row 1 when the total is odd (63 = 31 + 32).
+ * Launched over ceil(n / MORTON_LANES) work-items; the last one takes the tail
+ * through private copies. */
 kernel void morton_codes(global const float4 *centroids, uint n, float4 lo, float4 row0,
                          float4 row1, float4 row2, uint n_axes, ulong max_q0, ulong max_q1,
                          ulong max_q2, global morton_t *codes, global uint *ids)
 {
-    uint i = get_global_id(0);
-    if (i >= n) return;
-    global const float *c = (global const float *)centroids + 4 * (size_t)i;
-    float dx = c[0] - lo.x, dy = c[1] - lo.y, dz = c[2] - lo.z;
-#if MORTON_BITS <= 32
-    uint q0 = morton_quantise_32(dx, dy, dz, row0, (uint)max_q0);
-    uint q1 = morton_quantise_32(dx, dy, dz, row1, (uint)max_q1);
-    uint q2 = morton_quantise_32(dx, dy, dz, row2, (uint)max_q2);
-    uint c3 = (morton_spread3_32(q0) << 2) | (morton_spread3_32(q1) << 1) | morton_spread3_32(q2);
-    uint c2 = (morton_spread2_32(q0) << 1) | morton_spread2_32(q1);
-    /* masks, not ?: chains, which LLVM turns into a switch that blocks vectorizing */
-    uint code = (c3 & (0u - (uint)(n_axes == 3))) | (c2 & (0u - (uint)(n_axes == 2))) |
-                (q0 & (0u - (uint)(n_axes == 1)));
-#else
-    ulong q0 = morton_quantise(dx, dy, dz, row0, max_q0);
-    ulong q1 = morton_quantise(dx, dy, dz, row1, max_q1);
-    ulong q2 = morton_quantise(dx, dy, dz, row2, max_q2);
-    ulong c3 = (morton_spread3(q0) << 2) | (morton_spread3(q1) << 1) | morton_spread3(q2);
-    ulong c2 = (morton_spread2(q0) << 1) | morton_spread2(q1);
-    ulong code = (c3 & (0ul - (ulong)(n_axes == 3))) | (c2 & (0ul - (ulong)(n_axes == 2))) |
-                 (q0 & (0ul - (ulong)(n_axes == 1)));
-#endif
-    codes[i] = (morton_t)code;
-    ids[i] = i;
+    uint i0 = MORTON_LANES * get_global_id(0);
+    if (i0 >= n) return;
+    uint count = min(n - i0, (uint)MORTON_LANES);
+    float8 c[MORTON_LANES / 2];   /* two centroids each: x y z w x y z w */
+    if (count == MORTON_LANES) {
+        for (uint k = 0; k < MORTON_LANES / 2; ++k)
+            c[k] = vload8(k, (global const float *)(centroids + i0));
+    } else {
+        float tail[4 * MORTON_LANES];
+        for (uint k = 0; k < 4 * MORTON_LANES; ++k) tail[k] = 0.0f;
+        for (uint k = 0; k < count; ++k) vstore4(centroids[i0 + k], k, tail);
+        for (uint k = 0; k < MORTON_LANES / 2; ++k) c[k] = vload8(k, tail);
+    }
+    floatL_t dx = CENTROID_LANES(c, s04) - lo.x;
+    floatL_t dy = CENTROID_LANES(c, s15) - lo.y;
+    floatL_t dz = CENTROID_LANES(c, s26) - lo.z;
+    codeL_t q0 = morton_quantise(dx, dy, dz, row0, max_q0);
+    codeL_t q1 = morton_quantise(dx, dy, dz, row1, max_q1);
+    codeL_t q2 = morton_quantise(dx, dy, dz, row2, max_q2);
+    codeL_t code = n_axes == 3 ? (morton_spread3(q0) << 2) | (morton_spread3(q1) << 1) |
+                                     morton_spread3(q2)
+                 : n_axes == 2 ? (morton_spread2(q0) << 1) | morton_spread2(q1)
+                 : n_axes == 1 ? q0 : (codeL_t)(0);
+    uintL_t id = (uintL_t)(i0) + LANE_IDS;
+    if (count == MORTON_LANES) {
+        VSTORE_L(code, 0, codes + i0);
+        VSTORE_L(id, 0, ids + i0);
+    } else {
+        morton_t out[MORTON_LANES];
+        uint oid[MORTON_LANES];
+        VSTORE_L(code, 0, out);
+        VSTORE_L(id, 0, oid);
+        for (uint k = 0; k < count; ++k) { codes[i0 + k] = out[k]; ids[i0 + k] = oid[k]; }
+    }
 }
 
 /* Rows of tri8 times s (a power of two: bvhcl.geometry.tri_scale), in place. */
