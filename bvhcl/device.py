@@ -12,6 +12,7 @@ import os
 import pathlib
 import re
 import time
+import warnings
 from collections import defaultdict
 
 import numpy as np
@@ -46,6 +47,14 @@ def load_source(name: str) -> str:
             return expand((d / inc).read_text())
         return _INCLUDE.sub(sub, text)
     return expand((d / name).read_text())
+
+
+def _only_abi_notes(log: str) -> bool:
+    """Whether every warning in a build log is clang's note that a vector wider than the
+    CPU's registers changes the call ABI (float16 / ulong8 without AVX-512): the kernels
+    inline those calls, so pyopencl's CompilerWarning about it says nothing to users."""
+    lines = [ln for ln in (log or "").splitlines() if "warning:" in ln]
+    return bool(lines) and all("changes the ABI" in ln for ln in lines)
 
 
 def _opencl_c_std(dev: cl.Device) -> str:
@@ -207,10 +216,16 @@ class Device:
         if ks is None:
             t0 = time.perf_counter()
             prog = cl.Program(self.context, load_source(filename))
-            try:
-                prog.build(options=self.build_options(defines))
-            except cl.RuntimeError as e:
-                raise RuntimeError(f"building kernels/{filename} for {self.name} failed:\n{e}") from None
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", cl.CompilerWarning)
+                try:
+                    prog.build(options=self.build_options(defines))
+                except cl.RuntimeError as e:
+                    raise RuntimeError(f"building kernels/{filename} for {self.name} failed:\n{e}") from None
+            quiet = _only_abi_notes(prog.get_build_info(self.cl_device, cl.program_build_info.LOG))
+            for w in caught:
+                if not (quiet and issubclass(w.category, cl.CompilerWarning)):
+                    warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
             self.compile_seconds += time.perf_counter() - t0
             ks = {k.function_name: k for k in prog.all_kernels()}
             self._programs[key] = ks

@@ -71,6 +71,18 @@ def test_basic_device_builds_the_same_trees(method, monkeypatch):
     assert np.array_equal(a.prim_ids, b.prim_ids)
 
 
+def test_only_abi_notes_are_quiet():
+    """Clang's "changes the ABI" notes (16-float vectors without AVX-512) are dropped from
+    kernel builds; any other compiler warning still reaches the user."""
+    from bvhcl.device import _only_abi_notes
+    abi = ("warning: /tmp/x.cl:444:14: AVX vector return of type 'float16' (vector of 16 "
+           "'float' values) without 'avx512f' enabled changes the ABI")
+    other = "warning: /tmp/x.cl:12:3: unused variable 'k'"
+    assert _only_abi_notes(abi + "\n" + abi + "\n2 warnings generated.")
+    assert not _only_abi_notes(abi + "\n" + other)
+    assert not _only_abi_notes("") and not _only_abi_notes(None)
+
+
 def test_kernel_objects_cached():
     dev = bvhcl.get_device()
     a = dev.kernels("geometry.cl")
