@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import pathlib
 import re
+import threading
 import time
 import warnings
 from collections import defaultdict
@@ -47,6 +48,9 @@ def load_source(name: str) -> str:
             return expand((d / inc).read_text())
         return _INCLUDE.sub(sub, text)
     return expand((d / name).read_text())
+
+
+_BUILD_WARNINGS = threading.Lock()
 
 
 def _only_abi_notes(log: str) -> bool:
@@ -216,7 +220,8 @@ class Device:
         if ks is None:
             t0 = time.perf_counter()
             prog = cl.Program(self.context, load_source(filename))
-            with warnings.catch_warnings(record=True) as caught:
+            # catch_warnings swaps process-wide state: one build at a time inside it
+            with _BUILD_WARNINGS, warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", cl.CompilerWarning)
                 try:
                     prog.build(options=self.build_options(defines))

@@ -219,8 +219,10 @@ def morton_axes(lo, hi, bits: int):
     rows = np.zeros((3, 4), np.float32)
     max_q = [0, 0, 0]
     for j, (a, b) in enumerate(zip(live, per)):
-        # one float below 2^b so that the far end quantises to 2^b - 1, not 2^b
-        rows[j, a] = np.float32(np.nextafter(np.float32(2.0 ** b), np.float32(0)) / ext[a])
+        # one float below 2^b so that the far end quantises to 2^b - 1, not 2^b; at most
+        # FLT_MAX, not inf, where the extent is tiny (below ~1e-29): finite codes there
+        row = np.float64(np.nextafter(np.float32(2.0 ** b), np.float32(0))) / ext[a]
+        rows[j, a] = np.float32(min(row, float(np.finfo(np.float32).max)))
         max_q[j] = (1 << b) - 1
     return rows, k, max_q
 

@@ -185,12 +185,15 @@ inline uint8 morton_spread2(uint8 x)
 }
 #endif
 
-/* q = dot(c - lo, row) truncated and at most max_q. Rows put the far end just below
- * 2^bits, so q fits the code type before the min; NaN and negatives become 0. */
+/* q = dot(c - lo, row) truncated and at most max_q; NaN and negatives become 0. Rows
+ * put the far end just below 2^bits, but rounding (or a row clamped to FLT_MAX for a tiny
+ * extent) can go beyond: the float clamp at max_q (which rounds to at most 2^bits, and
+ * bits < the code type's width) keeps the conversion defined, the integer min exact. */
 inline codeL_t morton_quantise(floatL_t dx, floatL_t dy, floatL_t dz, float4 row, ulong max_q)
 {
     floatL_t q = dx * row.x + dy * row.y + dz * row.z;
     q = q > (floatL_t)(0.0f) ? q : (floatL_t)(0.0f);
+    q = q < (floatL_t)((float)max_q) ? q : (floatL_t)((float)max_q);
     codeL_t v = CONVERT_CODEL(q);
     return v < (codeL_t)(max_q) ? v : (codeL_t)(max_q);
 }

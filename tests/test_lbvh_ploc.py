@@ -74,6 +74,27 @@ def test_morton_axes_give_flat_bits_to_the_others():
     assert k == 0 and not rows.any()
 
 
+@pytest.mark.parametrize("bits, scale", [(30, 1e-30), (63, 1e-22), (63, 1e-35)])
+def test_morton_codes_of_tiny_extents_are_ordered(device, bits, scale):
+    """2^bits / extent overflows float32 for tiny scenes: the rows are clamped to FLT_MAX
+    and the kernel saturates, so the codes still follow the centroids (one live axis:
+    the code is the quantised coordinate) instead of depending on an undefined
+    conversion of inf (which PoCL and Oclgrind answered differently)."""
+    n = 41                                        # not a multiple of the kernel's lanes
+    x = np.linspace(0.0, 1.0, n) * scale
+    tri = np.zeros((n, 3, 3))
+    tri[:, :, 0] = x[:, None]                     # points on the x axis: one live axis
+    mesh = bvhcl.Mesh.from_triangles(tri)
+    geom = geometry.upload(device, mesh, Timer())
+    codes, _ = geometry.morton_codes(device, geom, bits, Timer())
+    got = device.read(codes, np.uint64 if bits > 32 else np.uint32, n).astype(np.uint64)
+    cent = device.read(geom.centroids, np.float32, 4 * n).reshape(-1, 4)[:, 0]
+    order = np.argsort(cent, kind="stable")
+    assert (np.diff(got[order].astype(np.int64) if bits < 63 else
+                    got[order].astype(np.float64)) >= 0).all(), "codes out of order"
+    assert len(np.unique(got)) > n // 2, "codes carry no information"
+
+
 STRESS = {
     "identical_100k": lambda: scenes.identical(100_000),
     "flat": lambda: scenes.grid(70, 70),
