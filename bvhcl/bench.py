@@ -786,7 +786,7 @@ def parse_args(argv):
     p = argparse.ArgumentParser(prog="bvhcl bench", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true",
-                   help="small scenes, few rays: a smoke run (< 2 minutes)")
+                   help="small scenes, few rays: a smoke run (< 1 minute)")
     p.add_argument("--scenes", help="comma list: names, fnmatch patterns, files, or groups "
                    "meshes / procedural / all (default: the preset's)")
     p.add_argument("--secondary-scenes", help="scenes for the device configs after the first "
