@@ -197,6 +197,10 @@ class Device:
         self._programs: dict = {}
         self.pool = BufferPool(self.context, default_limit(cl_device))
         self._scalar_types: dict = {}        # cl.Kernel -> scalar argument dtypes
+        # a cl.Kernel's arguments are set, then it is enqueued: OpenCL allows no two
+        # threads to set one kernel object's arguments at once (PoCL crashed, or ran a
+        # launch with the other thread's buffers), so both happen under this lock
+        self._launch = threading.Lock()
 
     def __repr__(self):
         return f"<bvhcl.Device {self.name}>"
@@ -358,12 +362,13 @@ class Device:
                 conv.append(np.float32(a))
             else:
                 conv.append(a)
-        if kernel not in self._scalar_types:
-            types = [a.dtype if isinstance(a, np.generic) else None for a in conv]
-            kernel.set_scalar_arg_dtypes(types)
-            self._scalar_types[kernel] = types
         gsize = ((n + local - 1) // local) * local
-        ev = kernel(self.queue, (gsize,), (local,), *conv)
+        with self._launch:
+            if kernel not in self._scalar_types:
+                types = [a.dtype if isinstance(a, np.generic) else None for a in conv]
+                kernel.set_scalar_arg_dtypes(types)
+                self._scalar_types[kernel] = types
+            ev = kernel(self.queue, (gsize,), (local,), *conv)
         if timer is not None:
             timer.add(stage or kernel.function_name, ev)
         return ev

@@ -71,6 +71,40 @@ def test_basic_device_builds_the_same_trees(method, monkeypatch):
     assert np.array_equal(a.prim_ids, b.prim_ids)
 
 
+THREADS_SCRIPT = r"""
+import sys, threading, numpy as np, bvhcl
+from bvhcl import rays, scenes
+sys.setswitchinterval(1e-5)          # thread switches between a launch's steps
+mesh = scenes.icosphere(2)
+o, d = rays.camera_rays(mesh, 16, 16)
+want = bvhcl.build(mesh).intersect(o, d).prim
+errors = []
+def work(method):
+    try:
+        for _ in range(60):
+            bvh = bvhcl.build(mesh, method=method)
+            bvh.validate()
+            assert (bvh.intersect(o, d).prim >= 0).sum() == (want >= 0).sum()
+    except Exception as e:
+        errors.append(repr(e))
+threads = [threading.Thread(target=work, args=(m,)) for m in ("lbvh", "binned_sah", "ploc", "lbvh")]
+[t.start() for t in threads]
+[t.join() for t in threads]
+print("errors", errors)
+sys.exit(1 if errors else 0)
+"""
+
+
+def test_threads_share_a_device():
+    """Builds and traces from four threads on one device: a kernel's arguments are set
+    and it is launched under the device's lock (without it PoCL crashed within a second,
+    or a build ran with the other thread's buffers: invalid trees). A subprocess, so a
+    crash is a failure here, not the end of the test run."""
+    r = subprocess.run([sys.executable, "-c", THREADS_SCRIPT], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, (r.returncode, r.stdout[-2000:], r.stderr[-2000:])
+
+
 def test_only_abi_notes_are_quiet():
     """Clang's "changes the ABI" notes (16-float vectors without AVX-512) are dropped from
     kernel builds; any other compiler warning still reaches the user."""
