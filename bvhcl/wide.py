@@ -36,6 +36,10 @@ FILE_FORMAT = "bvhcl-wide"
 FILE_VERSION = 1
 STACK_SIZES = (32, 64, 128, 256, 512, 1024)
 LOCAL_SIZE = 64
+# The largest local_size on a CPU device: PoCL runs a work-group on one thread and keeps
+# every work-item's private traversal state (a packet's stacks: ~3-4 KB) on that
+# thread's 8 MB stack; the packet kernel at 3072 work-items overflowed it (a crash).
+CPU_LOCAL_MAX = 512
 
 
 def wide_dtype(width: int) -> np.dtype:
@@ -168,8 +172,8 @@ class WideBVH(DeviceSyncedNodes):
         coherent()), the others one by one; the same hits up to ties between triangles
         at equal t; not on GPU devices (see trace_wide). False: every ray alone.
         local_size: work-items per work-group (default 64; a work-item traces a packet
-        or a ray), an integer from 1 to the device's (and kernel's) largest work-group;
-        ValueError otherwise."""
+        or a ray), an integer from 1 to the device's (and kernel's) largest work-group,
+        at most CPU_LOCAL_MAX (512) on a CPU device; ValueError otherwise."""
         dev, bufs = self._device_buffers(device)
         ks = []
         t, prim, u, v, steps = trace_wide(dev, bufs, self.tri_scale, self.n_nodes, self.width,
@@ -425,10 +429,13 @@ def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int
     nodes_buf, tri8_buf, prims_buf = bufs
     if not isinstance(packets, (bool, np.bool_)):
         raise ValueError(f"packets: expected True or False, got {packets!r}")
+    largest = min(dev.max_local, CPU_LOCAL_MAX) if dev.is_cpu else dev.max_local
     if (isinstance(local, (bool, np.bool_)) or not isinstance(local, (int, np.integer))
-            or not 1 <= local <= dev.max_local):
-        raise ValueError(f"local_size: expected an integer in [1, {dev.max_local}] (the "
-                         f"device's largest work-group), got {local!r}")
+            or not 1 <= local <= largest):
+        raise ValueError(f"local_size: expected an integer in [1, {largest}] (the "
+                         f"device's largest work-group"
+                         f"{', at most 512 on a CPU device' if dev.is_cpu else ''}), "
+                         f"got {local!r}")
     local = int(local)
     o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax,
                                                           finite=False)

@@ -305,6 +305,19 @@ def test_local_size_checked(bad):
             query(o, d, local_size=bad)
 
 
+@pytest.mark.parametrize("bad", [513, 3072, 4096])
+def test_local_size_at_most_512_on_a_cpu(bad):
+    """PoCL keeps a work-group's traversal state on one thread's stack: the packet kernel
+    at 3072 work-items (4096 is the device's reported limit) overflowed it and crashed."""
+    if not bvhcl.get_device(None).is_cpu:
+        pytest.skip("the cap is for CPU devices")
+    wide = bvhcl.build(scenes.icosphere(1)).collapse(8)
+    o, d = rays.camera_rays(scenes.icosphere(1), 32, 32)       # coherent: the packet kernel
+    for query in (wide.intersect, wide.occluded):
+        with pytest.raises(ValueError, match="local_size.*512"):
+            query(o, d, local_size=bad)
+
+
 @pytest.mark.parametrize("bad", ["no", None, 1])
 def test_packets_flag_checked(bad):
     wide = bvhcl.build(scenes.icosphere(1)).collapse(8)
@@ -312,7 +325,7 @@ def test_packets_flag_checked(bad):
         wide.intersect(np.zeros((4, 3)), np.ones((4, 3)), packets=bad)
 
 
-@pytest.mark.parametrize("local", [1, 3, 1000])
+@pytest.mark.parametrize("local", [1, 3, 500, 512])
 def test_odd_local_sizes_trace_the_same(local):
     mesh = scenes.icosphere(2)
     wide = bvhcl.build(mesh).collapse(8)
