@@ -176,6 +176,9 @@ def save_npz(path, meta: dict, **arrays):
     written in place."""
     text = json.dumps(meta)                       # fails before any file is touched
     target = pathlib.Path(os.path.realpath(path))
+    if target.exists() and not target.is_file():
+        # the rename below would replace a FIFO, a device or a socket with a file
+        raise ValueError(f"path: {path} exists and is not a regular file")
     try:
         fd, tmp = _new_file_beside(target)
     except OSError as e:

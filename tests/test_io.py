@@ -120,6 +120,23 @@ def test_save_through_a_symlink_and_from_threads(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["link.npz", "real.npz", "same.npz"]
 
 
+def test_save_refuses_what_is_not_a_regular_file(tmp_path):
+    """The temporary file is renamed over the target: over a FIFO or a device that would
+    replace it with a file (as root, /dev/null). A directory is refused the same way."""
+    import os
+    import stat
+    bvh = bvhcl.build(scenes.icosphere(1))
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    for target in (fifo, tmp_path):
+        with pytest.raises(ValueError, match="path: .* not a regular file"):
+            bvh.save(target)
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode)
+    with pytest.raises(ValueError, match="not a regular file"):
+        bvh.collapse(8).save(fifo)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pipe"]
+
+
 def test_save_modes_and_no_fallback_on_a_full_disk(tmp_path, monkeypatch):
     import errno
     import os
