@@ -120,12 +120,20 @@ def _pick(spec, candidates):
         if not 0 <= spec < len(candidates):
             raise ValueError(f"device: index {spec} out of range (have: {names})")
         return candidates[spec]
+    if not re.search(r"[^\W_]", spec):
+        # "" or ":" would match every device name ("Platform: device") as a substring
+        raise ValueError(f"device: expected an index, a name or 'platform:device', got "
+                         f"{spec!r} (have: {names})")
     m = re.fullmatch(r"(\d+)(?::(\d+))?", spec.strip())
     if m:   # pyopencl's PYOPENCL_CTX form "platform[:device]"
         plats = cl.get_platforms()
         p, k = int(m.group(1)), int(m.group(2) or 0)
         if p >= len(plats) or k >= len(plats[p].get_devices()):
-            raise ValueError(f"device {spec!r}: no such platform:device (have: {names})")
+            have = "; ".join(f"{i}: {pl.name} ({len(pl.get_devices())} device(s))"
+                             for i, pl in enumerate(plats))
+            raise ValueError(f"device {spec!r}: no such platform:device, a string of digits "
+                             f"is pyopencl's platform[:device] (platforms: {have}; an int "
+                             f"picks from: {names})")
         return plats[p].get_devices()[k]
     matches = [d for d in candidates if spec.lower() in _describe(d).lower()]
     if not matches:

@@ -29,6 +29,11 @@ def test_default_is_pthread_and_selection():
     assert bvhcl.get_device(0) is bvhcl.devices()[0]
     with pytest.raises(ValueError, match="matches no OpenCL device"):
         bvhcl.get_device("no-such-device")
+    for empty in ("", " ", ":", "-"):               # substrings of every device's name
+        with pytest.raises(ValueError, match="device: expected an index, a name"):
+            bvhcl.get_device(empty)
+    with pytest.raises(ValueError, match="pyopencl's platform.*platforms: 0: "):
+        bvhcl.get_device("99:0")
 
 
 def test_env_selects_device():
