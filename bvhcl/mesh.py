@@ -150,10 +150,16 @@ def _check_indices(f: np.ndarray, n_vertices: int):
                          f"first is face {bad[0]} {f[bad[0]].tolist()}")
 
 
+def is_real_dtype(dtype) -> bool:
+    """Floats or integers: not bools, complex numbers, strings, objects, nor timedelta /
+    datetime (which numpy's type tree puts under the integers)."""
+    return np.dtype(dtype).kind in "fiu"
+
+
 def _validate(vertices, faces):
     v = np.asarray(vertices)
     f = np.asarray(faces)
-    if v.dtype == object or not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
+    if not is_real_dtype(v.dtype):
         raise ValueError(f"vertices: expected a float array, got dtype {v.dtype}")
     # empty: [], (0,) or (0, k); (3, 0) is three vertices without coordinates
     if v.ndim != 2 or v.shape[1] != 3:
@@ -162,8 +168,8 @@ def _validate(vertices, faces):
         v = v.reshape(0, 3)
     if f.size == 0 and f.ndim <= 2 and len(f) == 0:
         f = f.reshape(0, 3).astype(np.int64)
-    if not np.issubdtype(f.dtype, np.integer):
-        if np.issubdtype(f.dtype, np.floating) and np.all(np.isfinite(f)) and np.all(f == np.round(f)):
+    if f.dtype.kind not in "iu":
+        if f.dtype.kind == "f" and np.all(np.isfinite(f)) and np.all(f == np.round(f)):
             if f.ndim == 2 and f.shape[1:] == (3,) and len(f):
                 _check_indices(f, len(v))        # before the cast: 1e20 would wrap around
             f = f.astype(np.int64)

@@ -28,7 +28,7 @@ import pyopencl as cl
 
 from .device import Timer
 from .geometry import tri8_bytes
-from .mesh import Mesh, _validate, frozen
+from .mesh import Mesh, _validate, frozen, is_real_dtype
 
 LOCAL = 64
 RUN_LOCAL = 256        # the one work-group of refit_inner_run
@@ -189,7 +189,7 @@ def check_vertex_shape(mesh: Mesh, vertices) -> np.ndarray:
     check_vertices checks without reading the values), else ValueError."""
     v = np.asarray(vertices)
     V = len(mesh.vertices)
-    if v.dtype == object or not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
+    if not is_real_dtype(v.dtype):
         raise ValueError(f"vertices: expected a float array, got dtype {v.dtype}")
     if v.shape != (V, 3):
         raise ValueError(f"vertices: expected shape ({V}, 3) (the mesh's vertex count; refit "
@@ -215,7 +215,7 @@ def check_changed(changed, n_faces: int) -> np.ndarray:
         return np.flatnonzero(c)
     if c.size == 0:
         return np.zeros(0, np.int64)
-    if not np.issubdtype(c.dtype, np.integer) or c.ndim != 1:
+    if c.dtype.kind not in "iu" or c.ndim != 1:
         raise ValueError(f"changed: expected 1-d face indices or a bool mask over the faces, "
                          f"got dtype {c.dtype} shape {c.shape}")
     if c.min() < 0 or c.max() >= n_faces:

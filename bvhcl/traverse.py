@@ -6,6 +6,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .device import Device
+from .mesh import is_real_dtype
 
 STACK_SIZES = (32, 64, 128, 256)   # few sizes: each one is a separate compiled program
 MAX_DEPTH = STACK_SIZES[-1] - 1    # the deepest tree traversal takes (stack_size)
@@ -41,7 +42,7 @@ def check_rays(origins, directions, tmin, tmax, finite=True):
     o = _as_array("origins", origins)
     d = _as_array("directions", directions)
     for name, a in (("origins", o), ("directions", d)):
-        if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        if not is_real_dtype(a.dtype):
             raise ValueError(f"{name}: expected a float array, got dtype {a.dtype}")
         if a.ndim not in (1, 2) or a.shape[-1] != 3:
             raise ValueError(f"{name}: expected shape (n, 3) or (3,), got {a.shape}")
@@ -62,7 +63,7 @@ def check_rays(origins, directions, tmin, tmax, finite=True):
     lims = []
     for name, lim in (("tmin", tmin), ("tmax", tmax)):
         a = _as_array(name, lim)
-        if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        if not is_real_dtype(a.dtype):
             raise ValueError(f"{name}: expected a real number or array, got dtype {a.dtype}")
         a = a.astype(np.float64)
         if a.ndim == 0:

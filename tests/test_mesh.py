@@ -49,6 +49,10 @@ def test_load_real_scene_flattened():
     (V, F.astype(np.float32) + 0.5, "faces: expected an integer"),
     (V, np.array([[0, 1, 4]]), "index past the 4 vertices; first is face 0"),
     (V, np.array([[0, 1, 2], [0, -1, 2]]), "negative indices; first is face 1"),
+    # numpy's type tree puts timedelta under the integers
+    (V.astype("m8[s]"), F, "vertices: expected a float"),
+    (V, F.astype("m8[s]"), "faces: expected an integer"),
+    (V.astype(bool), F, "vertices: expected a float"),
 ])
 def test_bad_input(vertices, faces, match):
     with pytest.raises(ValueError, match=match):
@@ -73,6 +77,21 @@ def test_float32_overflow_named():
     v[0, 0] = 1e40
     with pytest.raises(ValueError, match="overflows float32"):
         bvhcl.Mesh(v, F)
+
+
+def test_timedelta_rays_and_refit_refused():
+    bvh = bvhcl.build((V, F), method="midpoint")
+    o, d = np.zeros((2, 3)), np.ones((2, 3))
+    for kw, match in ((dict(origins=o.astype("m8[s]"), directions=d), "origins: expected a float"),
+                      (dict(origins=o, directions=d.astype("m8[s]")), "directions: expected a float"),
+                      (dict(origins=o, directions=d, tmin=np.zeros(2, "m8[s]")), "tmin: expected a real")):
+        for query in (bvh.intersect, bvh.collapse(8).intersect):
+            with pytest.raises(ValueError, match=match):
+                query(**kw)
+    with pytest.raises(ValueError, match="vertices: expected a float"):
+        bvh.refit(V.astype("m8[s]"))
+    with pytest.raises(ValueError, match="changed: expected 1-d face indices"):
+        bvh.refit(V, changed=np.zeros(1, "m8[s]"))
 
 
 def test_bad_objects():
