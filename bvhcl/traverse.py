@@ -62,9 +62,12 @@ def check_rays(origins, directions, tmin, tmax, finite=True):
         raise_bad_rays(o, d)
     lims = []
     for name, lim in (("tmin", tmin), ("tmax", tmax)):
+        if isinstance(lim, int) and not isinstance(lim, bool):
+            lim = float(lim)                  # beyond int64 numpy would make an object
         a = _as_array(name, lim)
         if not is_real_dtype(a.dtype):
-            raise ValueError(f"{name}: expected a real number or array, got dtype {a.dtype}")
+            raise ValueError(f"{name}: expected a real number or array, got "
+                             f"{f'dtype {a.dtype}' if a.ndim else repr(lim)}")
         a = a.astype(np.float64)
         if a.ndim == 0:
             if np.isnan(a):

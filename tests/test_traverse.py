@@ -131,6 +131,11 @@ def test_zero_direction_misses_and_bad_rays():
         bvh.intersect(np.zeros((2, 3)), np.ones((2, 3)), tmax=np.ones(3))
     with pytest.raises(ValueError, match="tmin: is NaN"):
         bvh.occluded(np.zeros((2, 3)), np.ones((2, 3)), tmin=np.nan)
+    with pytest.raises(ValueError, match="tmax: expected a real number or array, got None"):
+        bvh.intersect(np.zeros((2, 3)), np.ones((2, 3)), tmax=None)
+    # a Python int beyond int64 is a real number (numpy alone would make it an object)
+    far = bvh.intersect(np.zeros((2, 3)), np.ones((2, 3)), tmax=2 ** 70)
+    assert (far.prim == bvh.intersect(np.zeros((2, 3)), np.ones((2, 3))).prim).all()
     # broadcasting one origin to many directions
     h = bvh.intersect([0, 0, 0], np.eye(3))
     assert (h.prim >= 0).all()
