@@ -230,7 +230,7 @@ def load(path, device=None):
     check_arrays(path, data, NODE_DTYPE)
     return checked_load(path, lambda: BVH(
         Mesh(data["vertices"], data["faces"]), data["nodes"], data["prim_ids"],
-        int(meta["depth"]), meta["method"], meta.get("options", {}), *cost_and_policy(meta),
+        _meta_int(meta, "depth"), meta["method"], meta.get("options", {}), *cost_and_policy(meta),
         device=get_device(device) if device is not None else None), node_depths, "")
 
 
@@ -281,6 +281,7 @@ def cost_and_policy(meta: dict):
 
 
 def _meta_int(meta, key) -> int:
+    """An integer field of saved metadata (12.7 or "12" is not one: ValueError)."""
     v = meta[key]
     if not isinstance(v, int) or isinstance(v, bool):
         raise ValueError(f"metadata {key!r} is {v!r}, expected an integer")

@@ -271,21 +271,22 @@ class WideBVH(DeviceSyncedNodes):
 def load_wide(path, device=None, data=None) -> WideBVH:
     """Reads a file written by WideBVH.save; ValueError for anything it does not
     understand. `data`: the file's arrays when the caller (bvhcl.load) already read them."""
-    from .bvh import check_arrays, check_format, checked_load, cost_and_policy, read_meta, read_npz
+    from .bvh import (_meta_int, check_arrays, check_format, checked_load, cost_and_policy,
+                      read_meta, read_npz)
     path = pathlib.Path(path)
     if data is None:
         data = read_npz(path)
     meta = read_meta(path, data)
     check_format(path, meta, FILE_FORMAT, FILE_VERSION, "wide version")
     try:
-        W = int(meta["width"])
+        W = _meta_int(meta, "width")
         _check_width(W)
     except (KeyError, ValueError, TypeError):
         raise ValueError(f"{path}: bad width {meta.get('width')!r}") from None
     check_arrays(path, data, wide_dtype(W))
     return checked_load(path, lambda: WideBVH(
         Mesh(data["vertices"], data["faces"]), data["nodes"], data["prim_ids"], W,
-        int(meta["depth"]), meta["method"], meta.get("source_method", "?"),
+        _meta_int(meta, "depth"), meta["method"], meta.get("source_method", "?"),
         *cost_and_policy(meta), device=get_device(device) if device is not None else None),
         wide_depths, "wide ")
 

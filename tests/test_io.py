@@ -49,6 +49,17 @@ def test_refuses_other_files(tmp_path):
     np.savez(broken, **{**z, "nodes": nodes})
     with pytest.raises(ValueError, match="corrupt bvhcl file: node 0"):
         bvhcl.load(broken)
+    # integer metadata must be integers: 12.7 or "12" used to load as 12
+    for tree, name in ((bvh, "binary"), (bvh.collapse(8), "wide")):
+        tree.save(p)
+        z = dict(np.load(p))
+        for key in ("depth", "leaf_size") + (("width",) if name == "wide" else ()):
+            meta = json.loads(str(z["meta"]))
+            for bad_value in (meta[key] + 0.7, str(meta[key])):
+                meta[key] = bad_value
+                np.savez(bad, **{**z, "meta": np.array(json.dumps(meta))})
+                with pytest.raises(ValueError, match=f"{key}|width"):
+                    bvhcl.load(bad)
 
 
 def test_numpy_option_values_save_and_load(tmp_path):
