@@ -230,7 +230,7 @@ def load(path, device=None):
     check_arrays(path, data, NODE_DTYPE)
     return checked_load(path, lambda: BVH(
         Mesh(data["vertices"], data["faces"]), data["nodes"], data["prim_ids"],
-        _meta_int(meta, "depth"), meta["method"], meta.get("options", {}), *cost_and_policy(meta),
+        meta_int(meta, "depth"), meta["method"], meta.get("options", {}), *cost_and_policy(meta),
         device=get_device(device) if device is not None else None), node_depths, "")
 
 
@@ -277,10 +277,10 @@ def check_arrays(path, data: dict, node_dtype):
 def cost_and_policy(meta: dict):
     """(CostModel, LeafPolicy) from saved metadata; bad values raise ValueError."""
     return (CostModel(meta["traversal_cost"], meta["intersection_cost"]),
-            LeafPolicy(_meta_int(meta, "leaf_size"), _meta_int(meta, "max_leaf_size")))
+            LeafPolicy(meta_int(meta, "leaf_size"), meta_int(meta, "max_leaf_size")))
 
 
-def _meta_int(meta, key) -> int:
+def meta_int(meta, key) -> int:
     """An integer field of saved metadata (12.7 or "12" is not one: ValueError)."""
     v = meta[key]
     if not isinstance(v, int) or isinstance(v, bool):

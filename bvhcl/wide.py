@@ -271,7 +271,7 @@ class WideBVH(DeviceSyncedNodes):
 def load_wide(path, device=None, data=None) -> WideBVH:
     """Reads a file written by WideBVH.save; ValueError for anything it does not
     understand. `data`: the file's arrays when the caller (bvhcl.load) already read them."""
-    from .bvh import (_meta_int, check_arrays, check_format, checked_load, cost_and_policy,
+    from .bvh import (meta_int, check_arrays, check_format, checked_load, cost_and_policy,
                       read_meta, read_npz)
     path = pathlib.Path(path)
     if data is None:
@@ -279,14 +279,14 @@ def load_wide(path, device=None, data=None) -> WideBVH:
     meta = read_meta(path, data)
     check_format(path, meta, FILE_FORMAT, FILE_VERSION, "wide version")
     try:
-        W = _meta_int(meta, "width")
+        W = meta_int(meta, "width")
         _check_width(W)
     except (KeyError, ValueError, TypeError):
         raise ValueError(f"{path}: bad width {meta.get('width')!r}") from None
     check_arrays(path, data, wide_dtype(W))
     return checked_load(path, lambda: WideBVH(
         Mesh(data["vertices"], data["faces"]), data["nodes"], data["prim_ids"], W,
-        _meta_int(meta, "depth"), meta["method"], meta.get("source_method", "?"),
+        meta_int(meta, "depth"), meta["method"], meta.get("source_method", "?"),
         *cost_and_policy(meta), device=get_device(device) if device is not None else None),
         wide_depths, "wide ")
 
@@ -435,7 +435,7 @@ def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int
             or not 1 <= local <= largest):
         raise ValueError(f"local_size: expected an integer in [1, {largest}] (the "
                          f"device's largest work-group"
-                         f"{', at most 512 on a CPU device' if dev.is_cpu else ''}), "
+                         f"{f', at most {CPU_LOCAL_MAX} on a CPU device' if dev.is_cpu else ''}), "
                          f"got {local!r}")
     local = int(local)
     o, d, (tmin_a, tmin_s), (tmax_a, tmax_s) = check_rays(origins, directions, tmin, tmax,
