@@ -100,9 +100,11 @@ inline uint clz64(ulong x)
  * kernel's work-items one after another on a core, so the random reads of successive
  * items (boxes or faces in Morton or leaf order) otherwise overlap little. Measured
  * (interleaved in one process): gather_boxes 4.5 -> 3.9 ms and gather_triangles 5.0 ->
- * 3.9 on icosphere(8), ploc_init 2.0 -> 1.5 on Sponza. Not where the reads are already
- * near in order (prim_bounds: none), nor for scattered writes (emit_pairs: 1.4x
- * slower). clang's builtin, a prefetcht0, on x86-64; elsewhere nothing. */
+ * 3.9 on icosphere(8), ploc_init 2.0 -> 1.5 on Sponza, emit_pairs' child reads: LBVH's
+ * finalize 16.0 -> 15.1 ms on icosphere(8) (binned SAH's, whose children lie nearer,
+ * unchanged). Not where the reads are already near in order (prim_bounds: none), nor
+ * for scattered writes (emit_pairs' node writes: 1.4x slower). clang's builtin, a
+ * prefetcht0, on x86-64; elsewhere nothing. */
 #if defined(__has_builtin) && defined(__x86_64__)
 #if __has_builtin(__builtin_prefetch)
 #define PREFETCH(p) __builtin_prefetch((const global void *)(p))

@@ -141,6 +141,11 @@ kernel void emit_pairs(uint n_raw, global const uint2 *raw, global const Box *no
 {
     uint i = get_global_id(0);
     if (i >= n_raw) return;
+    if (i + GATHER_AHEAD < n_raw && kept_inner(meta[i + GATHER_AHEAD])) {
+        uint2 ca = raw[i + GATHER_AHEAD];     /* the children a later item reads (bvh.h) */
+        PREFETCH(node_box + ca.x); PREFETCH(node_box + ca.y);
+        PREFETCH(meta + ca.x); PREFETCH(meta + ca.y);
+    }
     if (i == 0) write_child(nodes, 0, 0, node_box, meta);
     uint2 m = meta[i];
     if (!kept_inner(m)) return;
