@@ -89,9 +89,8 @@ def test_morton_codes_of_tiny_extents_are_ordered(device, bits, scale):
     codes, _ = geometry.morton_codes(device, geom, bits, Timer())
     got = device.read(codes, np.uint64 if bits > 32 else np.uint32, n).astype(np.uint64)
     cent = device.read(geom.centroids, np.float32, 4 * n).reshape(-1, 4)[:, 0]
-    order = np.argsort(cent, kind="stable")
-    assert (np.diff(got[order].astype(np.int64) if bits < 63 else
-                    got[order].astype(np.float64)) >= 0).all(), "codes out of order"
+    ordered = got[np.argsort(cent, kind="stable")]
+    assert (ordered[1:] >= ordered[:-1]).all(), "codes out of order"
     assert len(np.unique(got)) > n // 2, "codes carry no information"
 
 
