@@ -487,7 +487,7 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
     timer = Timer()
     wall0 = time.perf_counter()
     try:
-        geom = upload(dev, mesh, timer)
+        geom = upload(dev, mesh, timer, boxes=builder.needs_boxes(opts))
         raw = builder.build(geom, policy, cost, timer, **opts)
         fin = finalize(geom, raw, policy, cost, timer)
     except BaseException:

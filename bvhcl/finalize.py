@@ -8,7 +8,7 @@ for range trees (RawTree.contiguous) the child pairs sorted by parent height are
 in one launch (one host read); other trees take a breadth-first emit that also lays
 leaf primitives out contiguously: one launch set and one read per wide level, the
 narrow ones (top and tail) in one-work-group runs. Last, the leaf-ordered triangles for
-traversal."""
+traversal, unless the builder gathered them (RawTree.tris: LBVH)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -53,7 +53,7 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
         nodes, n_nodes, prims, depth = _emit_range(geom, tree, bu, ks, timer)
     else:
         nodes, n_nodes, prims, depth = _emit_breadth_first(geom, tree, bu, ks, timer)
-    tris = gather_triangles(dev, geom, prims, timer)
+    tris = tree.tris if tree.tris is not None else gather_triangles(dev, geom, prims, timer)
     # the nodes are read back only when the host looks at them (bvhcl.synced: 28 MB and
     # ~6.6 ms for icosphere(8), ~7% of an LBVH build, which a build-and-trace never
     # needs); the root for the triangles' units, and the leaf order, now, in one wait.

@@ -26,29 +26,42 @@ def stream_local(dev: Device) -> int:
 
 @dataclass
 class Geometry:
-    """What builders see: n primitives' boxes (Box[n]) and centroids (float4[n]),
-    plus the uploaded mesh for finalize and traversal."""
+    """What builders see: n primitives' centroids (float4[n]) and boxes (Box[n]), plus
+    the uploaded mesh for finalize and traversal. upload computes both in one pass, or
+    the centroids alone for a builder that reads no per-face boxes (Builder.needs_boxes);
+    boxes are then computed on first use."""
     dev: Device
     n: int
     vertices: object
     faces: object
-    boxes: object
     centroids: object
     area_scale: float         # power of two: scaled_area's s (kernels/bvh.h, area_scale())
+    timer: Timer
+    _boxes: object = None
+
+    @property
+    def boxes(self):
+        if self._boxes is None:
+            self._boxes = self.dev.empty(32 * self.n)
+            self.dev.run(self.dev.kernels("geometry.cl")["prim_bounds"], self.n, self.vertices,
+                         self.faces, self.n, self._boxes, self.centroids,
+                         local=stream_local(self.dev), timer=self.timer, stage="bounds")
+        return self._boxes
 
 
-def upload(dev: Device, mesh: Mesh, timer: Timer) -> Geometry:
+def upload(dev: Device, mesh: Mesh, timer: Timer, boxes: bool = True) -> Geometry:
     n = mesh.n_faces
     # read in place on CPU devices (the build ends in a blocking read, and a Mesh's
     # arrays do not change): no 24 MB copy into new buffers per icosphere(8) build
     vbuf = dev.read_only(mesh.vertices)
     fbuf = dev.read_only(mesh.faces)
-    boxes = dev.empty(32 * n)
-    centroids = dev.empty(16 * n)
-    ks = dev.kernels("geometry.cl")
-    dev.run(ks["prim_bounds"], n, vbuf, fbuf, n, boxes, centroids, local=stream_local(dev),
-            timer=timer, stage="bounds")
-    return Geometry(dev, n, vbuf, fbuf, boxes, centroids, area_scale(mesh.vertices))
+    geom = Geometry(dev, n, vbuf, fbuf, dev.empty(16 * n), area_scale(mesh.vertices), timer)
+    if boxes:
+        geom.boxes                  # noqa: B018  (prim_bounds: boxes and centroids at once)
+    else:
+        dev.run(dev.kernels("geometry.cl")["prim_centroids"], n, vbuf, fbuf, n, geom.centroids,
+                local=stream_local(dev), timer=timer, stage="bounds")
+    return geom
 
 
 AREA_TOP = 40   # area_scale puts the largest coordinate at 2^40 (areas up to ~2^82)
@@ -192,12 +205,16 @@ def scale_triangles(dev: Device, tri8, n: int, s: float, timer: Timer):
         dev.run(ks["scale_rows"], rows, tri8, rows, float(s), timer=timer, stage="finalize")
 
 
-def gather_triangles(dev: Device, geom: Geometry, prim_order, timer: Timer):
-    """Leaf-ordered triangles in the device layout (tri_blocks), gathered on the device."""
+def gather_triangles(dev: Device, geom: Geometry, prim_order, timer: Timer, boxes=None,
+                     stage: str = "finalize"):
+    """Leaf-ordered triangles in the device layout (tri_blocks), gathered on the device;
+    with boxes (a Box[n] buffer), also the faces' boxes in prim_order order, in the same
+    pass (kernels/geometry.cl gather_triangles)."""
     tri8 = dev.empty(tri8_bytes(geom.n))
     ks = dev.kernels("geometry.cl")
     dev.run(ks["gather_triangles"], (geom.n + 7) // 8, geom.vertices, geom.faces, prim_order,
-            geom.n, tri8, local=stream_local(dev), timer=timer, stage="finalize")
+            geom.n, tri8, boxes is not None, boxes, local=stream_local(dev), timer=timer,
+            stage=stage)
     return tri8
 
 

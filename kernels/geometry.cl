@@ -20,6 +20,21 @@ kernel void prim_bounds(global const float *vertices, global const uint *faces, 
     STREAM_FENCE();
 }
 
+/* Centroids alone, for the builders that read no per-face boxes (LBVH: its walk reads
+ * them from gather_triangles): 16 bytes a face written instead of 48. */
+kernel void prim_centroids(global const float *vertices, global const uint *faces, uint n,
+                           global float4 *centroids)
+{
+    uint i = get_global_id(0);
+    if (i < n) {
+        uint3 f = load_face(faces, i);
+        float4 a = load_point(vertices, f.x), b = load_point(vertices, f.y);
+        float4 c = load_point(vertices, f.z);
+        STREAM_STORE(0.5f * (vmin4(vmin4(a, b), c) + vmax4(vmax4(a, b), c)), centroids + i);
+    }
+    STREAM_FENCE();
+}
+
 /* One work-item per chunk of boxes; run again on the partials to reach one box. */
 kernel void reduce_boxes(global const Box *boxes, uint n, uint chunk, global Box *partial)
 {
@@ -63,9 +78,13 @@ kernel void gather_boxes(global const Box *boxes, global const uint *prim_order,
 /* Block b of tri8 (bvh.h's layout, which traversal reads): the faces prim_order[8b ..
  * 8b + 7], zeros past n. One work-item per block, so each of its 9 rows is one whole
  * float8, streamed (bvh.h STREAM_STORE): one work-item per slot wrote 9 scalars at a
- * stride and took 6.5-8 ms on icosphere(8), this 4.6-4.9 (plain stores: 6.5). */
+ * stride and took 6.5-8 ms on icosphere(8), this 4.6-4.9 (plain stores: 6.5). With
+ * write_boxes, also the faces' boxes in that order (of the corners as given), from the
+ * corners it has read anyway: LBVH's walk reads them, and prim_bounds plus gather_boxes
+ * took ~2.6 ms more on icosphere(8) (interleaved). */
 kernel void gather_triangles(global const float *vertices, global const uint *faces,
-                             global const uint *prim_order, uint n, global float8 *tri8)
+                             global const uint *prim_order, uint n, global float8 *tri8,
+                             uint write_boxes, global Box *boxes)
 {
     uint b = get_global_id(0);
     if (b >= (n + 7) / 8) {
@@ -89,6 +108,10 @@ kernel void gather_triangles(global const float *vertices, global const uint *fa
             A[j] = load_point(vertices, f.x);
             B[j] = load_point(vertices, f.y);
             C[j] = load_point(vertices, f.z);
+            if (write_boxes) {
+                STREAM_STORE(vmin4(vmin4(A[j], B[j]), C[j]), &boxes[k].lo);
+                STREAM_STORE(vmax4(vmax4(A[j], B[j]), C[j]), &boxes[k].hi);
+            }
             traced_corners(&A[j], &B[j], &C[j]);
         }
     }

@@ -74,6 +74,34 @@ def test_morton_axes_give_flat_bits_to_the_others():
     assert k == 0 and not rows.any()
 
 
+def test_centroid_only_upload_and_gathered_boxes_match_prim_bounds(device):
+    """LBVH uploads centroids alone (prim_centroids) and takes its boxes from the
+    triangle gather: the same values as prim_bounds' boxes and centroids, degenerate
+    faces' boxes from their corners as given (gather_triangles flattens only the
+    triangles), and boxes still computed on first use."""
+    rng = np.random.default_rng(7)
+    tri = rng.uniform(-3, 5, (1001, 3, 3)).astype(np.float32)
+    tri[5, 2] = tri[5, 0] + 2.0 * (tri[5, 1] - tri[5, 0])      # collinear: zero area
+    tri[9, 1] = tri[9, 0]                                      # repeated corner
+    mesh = bvhcl.Mesh.from_triangles(tri)
+    n = mesh.n_faces
+    full = geometry.upload(device, mesh, Timer())
+    lazy = geometry.upload(device, mesh, Timer(), boxes=False)
+    assert lazy._boxes is None
+    read4 = lambda buf, k: device.read(buf, np.float32, 4 * k * n).reshape(n, -1)
+    assert (read4(lazy.centroids, 1) == read4(full.centroids, 1)).all()
+    order = rng.permutation(n).astype(np.uint32)
+    gathered = device.empty(32 * n)
+    tri8 = geometry.gather_triangles(device, lazy, device.to_device(order), Timer(),
+                                     boxes=gathered)
+    want = read4(full.boxes, 2)[order]
+    assert (read4(gathered, 2)[:, [0, 1, 2, 4, 5, 6]] == want[:, [0, 1, 2, 4, 5, 6]]).all()
+    plain = geometry.gather_triangles(device, full, device.to_device(order), Timer())
+    size = geometry.tri8_bytes(n) // 4
+    assert (device.read(tri8, np.float32, size) == device.read(plain, np.float32, size)).all()
+    assert (read4(lazy.boxes, 2) == read4(full.boxes, 2)).all()      # computed on use
+
+
 @pytest.mark.parametrize("bits, scale", [(30, 1e-30), (63, 1e-22), (63, 1e-35)])
 def test_morton_codes_of_tiny_extents_are_ordered(device, bits, scale):
     """2^bits / extent overflows float32 for tiny scenes: the rows are clamped to FLT_MAX

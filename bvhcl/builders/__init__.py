@@ -33,6 +33,8 @@ class RawTree:
     sah_collapse: bool       # finalize collapses subtrees into leaves where the SAH says so
     contiguous: bool = True  # every subtree covers a contiguous range of prim_order
     boxes_in_order: object = None   # optional Box[n] in prim_order order: finalize streams it
+    tris: object = None      # optional leaf-ordered triangles (geometry.gather_triangles of
+                             # prim_order), gathered by the builder: finalize uses them
     bottom_up: object = None        # BottomUp, when the builder's own walk computed it
     stages: tuple = ()       # stage names this builder reports, in order, for display
     inner_end: int = 0       # > 0: raw nodes [0, inner_end) hold every inner node
@@ -64,6 +66,7 @@ class Builder:
     defaults: dict           # option -> default
     doc: str
     checks: dict             # option -> check(value) -> value (ValueError naming it)
+    needs_boxes: Callable = lambda options: True   # reads Geometry.boxes (geometry.upload)
 
     def checked(self, options: dict) -> dict:
         """The options with every value checked (bvh.build, before any shortcut)."""
@@ -73,9 +76,12 @@ class Builder:
 BUILDERS: dict[str, Builder] = {}
 
 
-def register(name: str, doc: str, checks: dict | None = None, **defaults):
+def register(name: str, doc: str, checks: dict | None = None, needs_boxes=None, **defaults):
+    """needs_boxes: options -> whether the build reads the per-face boxes (default: it
+    does); upload then computes them with the centroids, in the same pass."""
     def deco(fn):
-        BUILDERS[name] = Builder(name, fn, defaults, doc, dict(checks or {}))
+        BUILDERS[name] = Builder(name, fn, defaults, doc, dict(checks or {}),
+                                 needs_boxes or Builder.needs_boxes)
         return fn
     return deco
 

@@ -5,8 +5,10 @@ SAH cost, leaf collapse) in one walk from the leaves (Apetrei 2014, kernels/lbvh
 lbvh_apetrei); finalize then only lays the tree out. On icosphere(8) the walk takes
 ~26 ms where Karras's top-down search (lbvh_karras, 32 ms; it builds the same tree bit
 for bit and is the tests' reference) plus finalize's parent links and bottom-up pass
-took ~59 ms. Stage "hierarchy" is that walk and the gather of the primitive boxes into
-Morton order.
+took ~59 ms. Stage "hierarchy" is that walk and the gather of the triangles into
+Morton order, which is the leaf order (finalize keeps them), with the boxes the walk
+reads; the upload computes centroids only. With treelet_rounds the leaf order changes:
+the boxes are gathered from the upload's instead and finalize gathers the triangles.
 
 Options: morton_bits (30): 30 (10 bits per axis, uint keys, 4 sort passes) or 63 (21
 per axis, ulong keys, 8 passes). Measured (bench/bench_lbvh_ploc.py): the same SAH on
@@ -23,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import check_morton_bits, gather_boxes, morton_codes
+from ..geometry import check_morton_bits, gather_boxes, gather_triangles, morton_codes
 from ..prims import radix_sort
 from ..treelet import check_rounds, restructure
 from . import BottomUp, RawTree, collapse_rule, register
@@ -38,13 +40,23 @@ def sorted_morton(geom, bits: int, timer):
 
 @register("lbvh", "Morton codes + radix sort + bottom-up radix tree (fastest build)",
           checks={"morton_bits": check_morton_bits, "treelet_rounds": check_rounds},
+          needs_boxes=lambda options: bool(options["treelet_rounds"]),
           morton_bits=30, treelet_rounds=0)
 def build_lbvh(geom, policy, cost, timer, morton_bits=30, treelet_rounds=0):
     dev, n = geom.dev, geom.n
     codes, order = sorted_morton(geom, morton_bits, timer)
     ks = dev.kernels("lbvh.cl", MORTON_BITS=morton_bits)
     n_raw = 2 * n - 1
-    boxes = gather_boxes(dev, geom, order, timer, stage="hierarchy")
+    tris = None
+    if treelet_rounds:
+        boxes = gather_boxes(dev, geom, order, timer, stage="hierarchy")
+    else:
+        # the leaves stay in Morton order: their triangles are gathered now, with the
+        # boxes the walk reads, in one pass over the corners (upload computed centroids
+        # only; icosphere(8) ~3.3 ms less than prim_bounds + gather_boxes + finalize's
+        # gather, interleaved)
+        boxes = dev.empty(32 * n)
+        tris = gather_triangles(dev, geom, order, timer, boxes=boxes, stage="hierarchy")
     raw, bu = dev.empty(8 * n_raw), BottomUp(dev, n_raw)
     ends, visits = dev.handoff_buffer(8 * n), dev.zeros(4 * n)
     rule = collapse_rule(policy, cost, True, geom.area_scale)
@@ -56,6 +68,6 @@ def build_lbvh(geom, policy, cost, timer, morton_bits=30, treelet_rounds=0):
         restructure(dev, raw, n_raw, n - 1, n_raw, bu, rule, treelet_rounds, timer)
         return RawTree(raw, n_raw, order, sah_collapse=True, bottom_up=bu, contiguous=False,
                        stages=("bounds", "morton", "sort", "hierarchy", "treelet", "finalize"))
-    return RawTree(raw, n_raw, order, sah_collapse=True, bottom_up=bu,
+    return RawTree(raw, n_raw, order, sah_collapse=True, bottom_up=bu, tris=tris,
                    inner_end=max(1, n - 1),          # Karras numbering: inner nodes first
                    stages=("bounds", "morton", "sort", "hierarchy", "finalize"))
