@@ -106,22 +106,6 @@ ALWAYS_INLINE void bin_records(global const Box *boxes, uint b, uint e, float4 c
     if ((e - b) & 1u) bin_record(boxes[e - 1], clo, s, nb, bins);
 }
 
-/* The task of work-item g in a launch of a power-of-two size: g with its bits reversed.
- * The per-level launches are sized for a level's capacity and its tasks take the first
- * indices; PoCL hands each thread a contiguous share of a launch's work-groups, so with
- * the plain mapping the first thread would get all of them (binning 2x slower on two
- * cores). Reversed, every contiguous power-of-two share gets every share-th task. */
-inline uint spread_index(uint g, uint size)
-{
-    uint r = g;
-    r = ((r >> 1) & 0x55555555u) | ((r & 0x55555555u) << 1);
-    r = ((r >> 2) & 0x33333333u) | ((r & 0x33333333u) << 2);
-    r = ((r >> 4) & 0x0F0F0F0Fu) | ((r & 0x0F0F0F0Fu) << 4);
-    r = ((r >> 8) & 0x00FF00FFu) | ((r & 0x00FF00FFu) << 8);
-    r = (r >> 16) | (r << 16);
-    return size > 1u ? r >> (32u - (31u - clz32(size))) : 0u;
-}
-
 /* Cheaper, or as cheap and more balanced (equal costs then split near the median). */
 inline int better(float cost, uint imbalance, float best, uint best_imbalance)
 {

@@ -69,6 +69,23 @@ inline uint clz64(ulong x)
 #endif
 }
 
+/* The task of work-item g in a launch of a power-of-two size: g with its bits reversed.
+ * PoCL hands each thread a contiguous share of a launch's work-groups, so where the
+ * work sits in the first indices (binned_sah.cl's per-level launches, sized for a
+ * level's capacity) or in runs of neighbouring ones (prims.cl radix_local's buckets),
+ * the plain mapping gives it to one thread (binning 2x slower on two cores). Reversed,
+ * every contiguous power-of-two share gets every share-th task. */
+inline uint spread_index(uint g, uint size)
+{
+    uint r = g;
+    r = ((r >> 1) & 0x55555555u) | ((r & 0x55555555u) << 1);
+    r = ((r >> 2) & 0x33333333u) | ((r & 0x33333333u) << 2);
+    r = ((r >> 4) & 0x0F0F0F0Fu) | ((r & 0x0F0F0F0Fu) << 4);
+    r = ((r >> 8) & 0x00FF00FFu) | ((r & 0x00FF00FFu) << 8);
+    r = (r >> 16) | (r << 16);
+    return size > 1u ? r >> (32u - (31u - clz32(size))) : 0u;
+}
+
 /* Stores to write-once streams that no kernel reads back soon (the leaf-ordered
  * triangles, per-primitive bounds): clang's non-temporal store, on x86 a streaming store
  * that skips reading each cache line in before overwriting it (a 63 MB triangle

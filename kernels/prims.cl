@@ -129,6 +129,63 @@ kernel void radix_scatter(global const KEY_T *keys_in, global const uint *vals_i
     }
 }
 
+/* The second half of the MSD-first sort (prims.py radix_sort): after one scatter by
+ * the top 8 bits, bucket spread_index(g) of the 256, [offsets[d * nblocks], the next
+ * bucket's start), is sorted by its low `low_bits` bits in `passes` stable LSD passes
+ * of `digit_bits` bits (<= LOCAL_DIGIT_BITS), ping-ponging between a and b: the result
+ * is in a after an even number of passes, else in b. A bucket (~n / 256 pairs) stays
+ * in the core's cache through its passes, which the whole-array passes do not, and
+ * wider digits there cost nothing (1.31M pairs: ~40% less than four 8-bit passes). */
+#define LOCAL_DIGIT_BITS 12
+#define LOCAL_INSERTION 64
+kernel void radix_local(global KEY_T *keys_a, global uint *vals_a, global KEY_T *keys_b,
+                        global uint *vals_b, uint n, global const uint *offsets, uint nblocks,
+                        uint digit_bits, uint passes)
+{
+    uint d = spread_index(get_global_id(0), get_global_size(0));
+    if (d >= 256u) return;
+    uint begin = offsets[d * nblocks];
+    uint end = d < 255u ? offsets[(d + 1) * nblocks] : n;
+    if (end - begin <= LOCAL_INSERTION) {
+        /* the counters would cost more than the pairs: a stable insertion sort by the
+         * low bits, in a, copied to b after an odd number of passes */
+        KEY_T low = passes * digit_bits >= 8u * sizeof(KEY_T) ? ~(KEY_T)0
+                                                              : ((KEY_T)1 << (passes * digit_bits)) - 1u;
+        for (uint i = begin + 1; i < end; ++i) {
+            KEY_T k = keys_a[i];
+            uint v = vals_a[i], j = i;
+            for (; j > begin && (keys_a[j - 1] & low) > (k & low); --j) {
+                keys_a[j] = keys_a[j - 1];
+                vals_a[j] = vals_a[j - 1];
+            }
+            keys_a[j] = k;
+            vals_a[j] = v;
+        }
+        if (passes & 1u)
+            for (uint i = begin; i < end; ++i) { keys_b[i] = keys_a[i]; vals_b[i] = vals_a[i]; }
+        return;
+    }
+    uint cnt[1u << LOCAL_DIGIT_BITS];
+    uint ndig = 1u << digit_bits;
+    global KEY_T *sk = keys_a, *dk = keys_b;
+    global uint *sv = vals_a, *dv = vals_b;
+    for (uint p = 0; p < passes; ++p) {
+        uint shift = p * digit_bits;
+        for (uint k = 0; k < ndig; ++k) cnt[k] = 0;
+        for (uint i = begin; i < end; ++i) cnt[(uint)(sk[i] >> shift) & (ndig - 1u)]++;
+        uint run = begin;
+        for (uint k = 0; k < ndig; ++k) { uint c = cnt[k]; cnt[k] = run; run += c; }
+        for (uint i = begin; i < end; ++i) {
+            KEY_T k = sk[i];
+            uint q = cnt[(uint)(k >> shift) & (ndig - 1u)]++;
+            dk[q] = k;
+            dv[q] = sv[i];
+        }
+        global KEY_T *t = sk; sk = dk; dk = t;
+        global uint *u = sv; sv = dv; dv = u;
+    }
+}
+
 kernel void iota(global uint *out, uint n)
 {
     uint i = get_global_id(0);

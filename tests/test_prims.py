@@ -87,6 +87,57 @@ def test_radix_sort_low_bits_only(device, key_bits):
     _check_sorted(keys, got_k, got_v, key_bits)
 
 
+@pytest.mark.parametrize("key_bits", [9, 12, 20, 23, 30, 32])
+def test_radix_sort_bucket_path_low_bits(device, key_bits):
+    """From MSD_MIN pairs: the top-digit scatter, then each bucket's passes
+    (radix_local, digits of up to 12 bits, both parities of the pass count); the bits
+    above key_bits are set at random and must not count."""
+    n = prims.MSD_MIN + 4097
+    keys = np.random.default_rng(key_bits).integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32)
+    got_k, got_v = _sort(device, keys, key_bits=key_bits)
+    _check_sorted(keys, got_k, got_v, key_bits)
+
+
+def test_radix_sort_bucket_path_63_bits(device):
+    n = prims.MSD_MIN * 3
+    rng = np.random.default_rng(63)
+    keys = rng.integers(0, 2**64, n, dtype=np.uint64)
+    keys[::7] = keys[3]                    # duplicates across the array: stability
+    got_k, got_v = _sort(device, keys, key_bits=63)
+    _check_sorted(keys, got_k, got_v, 63)
+
+
+@pytest.mark.parametrize("share", [0.12, 0.13])
+def test_radix_sort_skewed_and_tiny_buckets(device, share):
+    """Eight big buckets of `share` of the pairs each (a bucket above n / MSD_SKEW sends
+    the sort to the whole-array passes: 0.13 does, 0.12 does not) and the rest spread
+    over the other buckets, many below radix_local's insertion-sort size, one empty."""
+    n = prims.MSD_MIN * 2
+    rng = np.random.default_rng(int(share * 100))
+    top = rng.integers(9, 255, n)                       # bucket 255 stays empty
+    big = rng.random(n) < 8 * share
+    top[big] = rng.integers(1, 9, big.sum())
+    keys = ((top.astype(np.uint64) << np.uint64(22)) |
+            rng.integers(0, 2**22, n, dtype=np.uint64)).astype(np.uint32)
+    got_k, got_v = _sort(device, keys, key_bits=30)
+    _check_sorted(keys, got_k, got_v, 30)
+
+
+def test_radix_sort_bucket_path_matches_whole_array_passes(device, monkeypatch):
+    """Morton codes of a real mesh, both paths: the same permutation."""
+    from bvhcl import geometry, scenes
+    from bvhcl.device import Timer
+    mesh = scenes.icosphere(7)
+    geom = geometry.upload(device, mesh, Timer(), boxes=False)
+    codes, _ = geometry.morton_codes(device, geom, 30, Timer())
+    keys = device.read(codes, np.uint32, mesh.n_faces)
+    got = _sort(device, keys, key_bits=30)
+    monkeypatch.setattr(prims, "MSD_MIN", 1 << 40)
+    want = _sort(device, keys, key_bits=30)
+    assert (got[0] == want[0]).all() and (got[1] == want[1]).all()
+    _check_sorted(keys, *got, 30)
+
+
 def test_radix_sort_carries_arbitrary_values(device):
     rng = np.random.default_rng(3)
     keys = rng.integers(0, 1000, 20_000).astype(np.uint32)
