@@ -19,7 +19,8 @@ from .builders.auto import candidates as auto_candidates
 from .cost import CostModel, sah_cost
 from .device import Timer, get_device
 from .finalize import NODE_DTYPE, finalize
-from .geometry import too_small_to_hit, tri8_bytes, tri_scale, upload, warn_too_small
+from .geometry import (mesh_tri_scale, too_small_to_hit, tri8_bytes, tri_scale, upload,
+                       warn_lost_faces, warn_too_small)
 from .mesh import Mesh, as_mesh
 from .synced import DeviceSyncedNodes
 
@@ -329,9 +330,10 @@ def node_depths(nodes) -> np.ndarray:
     return tree_depths(len(nodes), children)
 
 
-def checked_load(path, make, depths, what: str):
+def checked_load(path, make, depths, what: str, stacklevel: int = 4):
     """make() -> the tree read from `path`, validated and its recorded depth checked
-    against depths(nodes); any inconsistency is a ValueError naming the file."""
+    against depths(nodes); any inconsistency is a ValueError naming the file.
+    stacklevel: of the lost-faces warning, counted from here (4: load's caller)."""
     try:
         tree = make()
         tree.validate()
@@ -339,6 +341,11 @@ def checked_load(path, make, depths, what: str):
             raise InvalidBVH("recorded depth does not match the tree")
     except (InvalidBVH, KeyError, ValueError, TypeError) as e:
         raise ValueError(f"{path}: corrupt bvhcl {what}file: {e}") from None
+    # the triangles' units from the mesh, not from the saved root box: validate accepts
+    # any box that contains its subtree, and a root grown to 1e30 picked units in which
+    # every ray missed. Faces too small to be hit in them are reported, as by build.
+    tree.tri_scale = mesh_tri_scale(tree.mesh)
+    warn_lost_faces(tree.mesh, tree.tri_scale, stacklevel)
     return tree
 
 

@@ -186,15 +186,31 @@ def count_too_small(dev: Device, tri8, n: int, timer: Timer) -> tuple[int, int]:
     return int(count), int(first)
 
 
-def warn_too_small(count: int, first_face: int, n_faces: int, s: float):
+def mesh_tri_scale(mesh: Mesh) -> float:
+    """tri_scale of the mesh's exact bounds (its faces' corners): the units a fresh
+    build's root box gives."""
+    if mesh.n_faces == 0:
+        return 1.0
+    corners = mesh.triangles().reshape(-1, 3)
+    return tri_scale(corners.min(axis=0), corners.max(axis=0))
+
+
+def warn_lost_faces(mesh: Mesh, s: float, stacklevel: int):
+    """warn_too_small for the mesh's faces in units of s, counted on the host (loads)."""
+    if s != 1.0:
+        lost = np.flatnonzero(too_small_to_hit(mesh, s))
+        warn_too_small(len(lost), lost[0] if len(lost) else -1, mesh.n_faces, s, stacklevel + 1)
+
+
+def warn_too_small(count: int, first_face: int, n_faces: int, s: float, stacklevel: int = 3):
     """RuntimeWarning for `count` faces too small to be hit in units of s (first_face:
-    the first of them), raised from bvh.build for its caller."""
+    the first of them), raised from bvh.build (by default) for its caller."""
     if count:
         warnings.warn(f"mesh: {count} of {n_faces} faces are too small to be hit at this "
                       f"scene's size (first: face {first_face}): the float32 triangle test "
                       f"runs in units of {s:g} (tri_scale, set by the largest coordinate so "
                       f"that far hits do not overflow), where their determinant underflows",
-                      RuntimeWarning, stacklevel=3)
+                      RuntimeWarning, stacklevel=stacklevel)
 
 
 def scale_triangles(dev: Device, tri8, n: int, s: float, timer: Timer):

@@ -14,7 +14,7 @@ import numpy as np
 import pyopencl as cl
 
 from .device import get_device
-from .geometry import tri_blocks
+from .geometry import count_too_small, tri_blocks, warn_lost_faces, warn_too_small
 
 
 class DeviceSyncedNodes:
@@ -79,13 +79,19 @@ class DeviceSyncedNodes:
         (geometry.tri_scale; a refit writes the triangles in the old ones), the device
         triangles are rebuilt in the new units from the mesh, so a refitted tree traces as
         a fresh or a reloaded one does. Rare (a scene crossing 2^+-40 units) and on the
-        host, where the float32 positions give them exactly."""
+        host, where the float32 positions give them exactly. Faces too small to be hit in
+        the tree's units after the refit are reported (RuntimeWarning), as build does."""
         if getattr(self, "_units_checked", True):
             return
         self._units_checked = True
         scale = self._root_tri_scale(self._root_node())
         if scale == self.tri_scale:
+            if scale != 1.0:       # faces the refit shrank below what the test can hit
+                count, first = count_too_small(dev, self._buffers[1], len(self.prim_ids), None)
+                warn_too_small(count, int(self.prim_ids[first]) if count else -1,
+                               len(self.prim_ids), scale, stacklevel=6)
             return
+        warn_lost_faces(self.mesh, scale, stacklevel=5)
         nodes_buf, _, prims_buf = self._buffers
         tris = dev.to_device(tri_blocks(self._leaf_triangles(), scale, dev.has_fp64))
         self._buffers = (nodes_buf, tris, prims_buf)

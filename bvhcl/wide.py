@@ -274,6 +274,8 @@ def load_wide(path, device=None, data=None) -> WideBVH:
     from .bvh import (meta_int, check_arrays, check_format, checked_load, cost_and_policy,
                       read_meta, read_npz)
     path = pathlib.Path(path)
+    # a warning from checked_load points at our caller's caller when bvhcl.load called
+    stacklevel = 4 if data is None else 5
     if data is None:
         data = read_npz(path)
     meta = read_meta(path, data)
@@ -288,7 +290,7 @@ def load_wide(path, device=None, data=None) -> WideBVH:
         Mesh(data["vertices"], data["faces"]), data["nodes"], data["prim_ids"], W,
         meta_int(meta, "depth"), meta["method"], meta.get("source_method", "?"),
         *cost_and_policy(meta), device=get_device(device) if device is not None else None),
-        wide_depths, "wide ")
+        wide_depths, "wide ", stacklevel)
 
 
 def wide_tri_scale(nodes) -> float:

@@ -317,6 +317,89 @@ def test_detail_lost_to_a_far_triangle_is_warned(far, lost):
         assert msgs == [] and hits > 1000
 
 
+def _sphere_beside(far):
+    sph = scenes.icosphere(2)
+    V = np.vstack([sph.vertices, [[far, far, -far], [far, 0.9 * far, -far], [0.9 * far, far, -far]]])
+    F = np.vstack([sph.faces, [[len(sph.vertices), len(sph.vertices) + 1, len(sph.vertices) + 2]]])
+    return sph, V, F
+
+
+def _lost_warnings(caught):
+    return [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)
+            and "too small to be hit" in str(w.message)]
+
+
+@pytest.mark.parametrize("wide", [False, True])
+def test_detail_lost_after_a_refit_or_a_load_is_warned(wide, tmp_path):
+    """As build warns for faces too small to be hit in the scene's units, so do the
+    first query after a refit into such units, a refit that shrinks faces in scaled
+    units, and load: they lost the hits silently (found by a fuzz review)."""
+    import warnings
+    sph, V, F = _sphere_beside(1.0)
+    tree = bvhcl.build(bvhcl.Mesh(V, F))
+    tree = tree.collapse(8) if wide else tree
+    o, d = rays.random_rays(sph, 500, seed=5)
+    far = V.copy()
+    far[-3:] = _sphere_beside(1e25)[1][-3:]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        tree.refit(far.astype(np.float32))
+        assert _lost_warnings(caught) == []             # reported by the next query
+        tree.intersect(o, d)
+        tree.intersect(o, d)                            # once per refit
+    msgs = _lost_warnings(caught)
+    assert len(msgs) == 1 and f"{sph.n_faces} of {len(F)} faces" in msgs[0], msgs
+    assert caught[-1].filename == __file__
+    tree.save(tmp_path / "t.npz")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        bvhcl.load(tmp_path / "t.npz")
+    assert len(_lost_warnings(caught)) == 1 and caught[-1].filename == __file__
+    # same units, faces shrunk by a second refit: counted on the device
+    small = bvhcl.build(bvhcl.Mesh(V, F)).collapse(8) if wide else bvhcl.build(bvhcl.Mesh(V, F))
+    mid = V.copy()
+    mid[-3:] = _sphere_beside(1e20)[1][-3:]            # scaled units, every face still hit
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        small.refit(mid.astype(np.float32))
+        small.intersect(o, d)
+        assert _lost_warnings(caught) == [] and small.tri_scale < 1.0
+        shrunk = mid.copy()
+        shrunk[: len(sph.vertices)] *= 1e-12             # the sphere, far below the units
+        small.refit(shrunk.astype(np.float32))
+        scale = small.tri_scale
+        small.intersect(o * 1e-12, d)
+        assert small.tri_scale == scale
+    msgs = _lost_warnings(caught)
+    assert len(msgs) == 1 and f"{sph.n_faces} of {len(F)} faces" in msgs[0], msgs
+
+
+@pytest.mark.parametrize("wide", [False, True])
+def test_load_takes_the_units_from_the_mesh_not_a_loose_root_box(wide, tmp_path):
+    """validate accepts a saved root box grown to 1e30 (it contains the tree), but the
+    units taken from it lost every hit: load takes them from the mesh."""
+    mesh = scenes.icosphere(3)
+    tree = bvhcl.build(mesh)
+    tree = tree.collapse(8) if wide else tree
+    tree.save(tmp_path / "t.npz")
+    with np.load(tmp_path / "t.npz") as z:
+        data = {k: z[k] for k in z.files}
+    nodes = data["nodes"].copy()
+    if wide:
+        used = nodes[0]["count"] > 0
+        used |= nodes[0]["child"] != 0xFFFFFFFF
+        for a in ("lo_x", "lo_y", "lo_z"):
+            nodes[0][a][used] = -1e30
+    else:
+        nodes[0]["lo"] = -1e30
+    data["nodes"] = nodes
+    np.savez(tmp_path / "loose.npz", **data)
+    o, d = rays.random_rays(mesh, 500, seed=2)
+    loaded = bvhcl.load(tmp_path / "loose.npz")
+    assert loaded.tri_scale == 1.0
+    assert compare_hits(loaded.intersect(o, d), brute_force(mesh, o, d))["mismatches"] == 0
+
+
 @pytest.mark.parametrize("start, end", [(1e25, 1.0), (1.0, 1e25), (1e-25, 1.0)])
 def test_triangle_units_follow_refits(start, end, tmp_path):
     # a refit across 2^+-40 units: the triangles are rebuilt in the new root box's units
