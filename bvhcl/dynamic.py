@@ -118,7 +118,6 @@ class DynamicBVH:
         self._refit_seconds = None         # a steady refit (not a new tree's first)
         self._first_refit_seconds = None
         self._growth = None                # learned degradation growth per frame
-        self._forced = False               # this frame's rebuild is max_degradation's
         self._build(as_mesh(mesh))
         if self.trace_cost is None and policy == "auto" and self.rays_per_frame:
             self._probe()
@@ -173,13 +172,14 @@ class DynamicBVH:
         if changed is not None:                 # checked on every path, used by refits
             from .refit import check_changed
             check_changed(changed, self.bvh.mesh.n_faces)
-        action = self._choose()
+        # the policy's choice changes its state only once the frame went through (a
+        # rejected frame, bad vertices say, left a rebuild marked forced)
+        action, forced, eager = self._choose()
         if action == "rebuild":
             from .refit import _with_vertices, check_vertices
             mesh = self.bvh.mesh
             v32 = check_vertices(mesh, vertices)
             refitted = None
-            forced, self._forced = self._forced, False
             if self.policy == "auto" and self._since_build and not forced:
                 # refit first: its SAH against the fresh build's measures the degradation,
                 # and the better of the two trees goes on (KEEP_MARGIN)
@@ -222,31 +222,33 @@ class DynamicBVH:
             self._excess += excess
             if self._since_build == 1:
                 self._first_excess = excess
+        self._eager = eager
         self.frames += 1
         self.history.append({"action": action, "sah": sah, "degradation": degradation,
                              "seconds": time.perf_counter() - t0})
         return self.bvh
 
-    def _choose(self) -> str:
+    def _choose(self) -> tuple:
+        """(action, forced: a rebuild max_degradation's cap takes without comparing,
+        the eager count after this frame)."""
+        eager = self._eager
         if self.policy != "auto":
-            return self.policy
+            return self.policy, False, eager
         if self.max_degradation is not None and self._sah0 > 0 and \
                 _sah(self.bvh) / self._sah0 > self.max_degradation:
-            self._forced = True              # the cap: the new tree is taken, not compared
-            return "rebuild"
+            return "rebuild", True, eager    # the cap: the new tree is taken, not compared
         net = self._rebuild_extra()
         if self._excess >= net:                                    # rent-or-buy: buy
-            self._eager = 0
-            return "rebuild"
+            return "rebuild", False, 0
         if self._growth is not None and self._since_build >= EXPLORE_EVERY:
-            return "rebuild"                 # re-measure the growth now and then
+            return "rebuild", False, eager   # re-measure the growth now and then
         if self._since_build == 0 and self._first_excess is not None and self._first_excess >= net:
             # one refit frame would already cost more than a rebuild: rebuild now, but
             # refit now and then to see whether the motion has calmed down
-            self._eager += 1
-            if self._eager % RETRY_EVERY:
-                return "rebuild"
-        return "refit"
+            eager += 1
+            if eager % RETRY_EVERY:
+                return "rebuild", False, eager
+        return "refit", False, eager
 
     def _rebuild_extra(self) -> float:
         """Seconds a rebuild costs beyond a refit: the build, plus the set-up the new

@@ -261,6 +261,23 @@ def test_dynamic_max_degradation_one_keeps_an_unmoved_tree():
     assert dyn.stats()["degradation"] == 1.0
 
 
+def test_dynamic_rejected_frame_leaves_the_policy_as_it_was():
+    """A frame with bad vertices raises before the policy's state moves (the choice ran
+    first and left a rebuild marked forced by max_degradation; found by a fuzz review)."""
+    mesh = scenes.icosphere(3)
+    dyn = bvhcl.DynamicBVH(mesh, max_degradation=1.01)
+    moved = mesh.vertices.copy()
+    moved[:100] *= 3                                 # degrades the tree past the cap
+    dyn.update(moved)
+    before = {k: v for k, v in vars(dyn).items() if isinstance(v, (int, float, bool, type(None)))}
+    bad = moved.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        dyn.update(bad)
+    after = {k: v for k, v in vars(dyn).items() if isinstance(v, (int, float, bool, type(None)))}
+    assert after == before and len(dyn.history) == 1
+
+
 def test_device_sah_of_huge_and_tiny_scenes():
     """The device SAH scales extents by the root's, so 1e20-unit scenes do not overflow."""
     from bvhcl.cost import sah_cost, sah_cost_device
