@@ -12,9 +12,11 @@ from typing import Callable
 import numpy as np
 
 from . import scenes
+from .cost import integer_in, real_number
 from .mesh import Mesh
 
 FRAMES = 60
+LIMIT = 1 << 20     # frames, grid size, fragments: far beyond any test scene
 _MESH_DIR = pathlib.Path(os.environ.get(
     "BVHCL_MESHES", pathlib.Path(__file__).resolve().parents[2] / "shared" / "meshes"))
 
@@ -27,9 +29,8 @@ class Animation:
     _frame: Callable[[int], np.ndarray]
 
     def frame(self, k: int) -> np.ndarray:
-        """Vertex positions of frame k (0 <= k < n_frames), float32 (V, 3)."""
-        if not 0 <= k < self.n_frames:
-            raise ValueError(f"frame: {k} is outside [0, {self.n_frames})")
+        """Vertex positions of frame k (an integer, 0 <= k < n_frames), float32 (V, 3)."""
+        k = integer_in("frame", k, 0, self.n_frames - 1)
         return np.ascontiguousarray(self._frame(k), np.float32)
 
     def mesh_at(self, k: int) -> Mesh:
@@ -46,6 +47,8 @@ def cloth(n: int = 128, frames: int = FRAMES, amplitude: float = 0.04) -> Animat
     """An n x n grid (2 n^2 triangles, the unit square) waving in z: a travelling wave
     whose height grows away from the pinned edge y = 0. Small deformation: boxes grow
     a little, the tree's quality stays close to a fresh build's."""
+    n, frames = integer_in("n", n, 1, 4096), integer_in("frames", frames, 1, LIMIT)
+    amplitude = _finite("amplitude", amplitude)
     mesh = scenes.grid(n, n)
     rest = mesh.vertices.astype(np.float64)
     x, y = rest[:, 0], rest[:, 1]
@@ -72,6 +75,10 @@ def twist(mesh: Mesh | None = None, frames: int = FRAMES, max_degrees: float = 1
     height h (0 at the bottom, 1 at the top) turns by h * angle, the angle growing
     linearly from 0 at frame 0 to max_degrees at the last frame."""
     mesh = twist_mesh() if mesh is None else mesh
+    frames = integer_in("frames", frames, 1, LIMIT)
+    max_degrees = _finite("max_degrees", max_degrees)
+    if mesh.n_faces == 0:
+        raise ValueError("mesh: twist needs a mesh with faces, got an empty one")
     rest = mesh.vertices.astype(np.float64)
     lo, hi = rest.min(axis=0), rest.max(axis=0)
     cx, cz = 0.5 * (lo[0] + hi[0]), 0.5 * (lo[2] + hi[2])
@@ -94,6 +101,10 @@ def explosion(frames: int = FRAMES, subdivisions: int = 6, fragments: int = 256,
     (faces grouped by nearest of random seed points) around a solid core that stays
     put. Each piece flies outwards along its seed's direction at its own speed (up to
     `spread` radii by the last frame) and tumbles about its own random axis."""
+    frames = integer_in("frames", frames, 1, LIMIT)
+    subdivisions = integer_in("subdivisions", subdivisions, 0, 8)
+    fragments = integer_in("fragments", fragments, 1, LIMIT)
+    spread = _finite("spread", spread)
     rng = np.random.default_rng(seed)
     shell = scenes.icosphere(subdivisions).triangles().astype(np.float64)
     core = scenes.icosphere(3, radius=0.5).triangles().astype(np.float64)
@@ -126,6 +137,13 @@ def explosion(frames: int = FRAMES, subdivisions: int = 6, fragments: int = 256,
         v[moving] = p + centres[vp] + (seeds * speed[:, None])[vp] * t
         return v
     return Animation("explosion", Mesh(rest, faces), frames, frame)
+
+
+def _finite(name: str, v) -> float:
+    v = real_number(name, v)
+    if not np.isfinite(v):
+        raise ValueError(f"{name}: expected a finite number, got {v!r}")
+    return v
 
 
 ANIMATIONS = {"cloth": cloth, "twist": twist, "explosion": explosion}

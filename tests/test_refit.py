@@ -278,6 +278,22 @@ def test_dynamic_rejected_frame_leaves_the_policy_as_it_was():
     assert after == before and len(dyn.history) == 1
 
 
+@pytest.mark.parametrize("make, match", [
+    (lambda: animation.cloth(n=4, frames=0), "frames"),
+    (lambda: animation.cloth(n=0), "n: expected an integer"),
+    (lambda: animation.cloth(n=4, amplitude=float("nan")), "amplitude"),
+    (lambda: animation.explosion(frames=3, subdivisions=1, fragments=0), "fragments"),
+    (lambda: animation.explosion(frames=3, subdivisions=-1), "subdivisions"),
+    (lambda: animation.twist(bvhcl.Mesh(np.zeros((0, 3)), np.zeros((0, 3), int))), "empty"),
+    (lambda: animation.cloth(n=4).frame(1.5), "frame: expected an integer"),
+    (lambda: animation.cloth(n=4).frame(True), "frame: expected an integer"),
+    (lambda: animation.cloth(n=4, frames=3).frame(3), r"frame: expected an integer in \[0, 2\]"),
+])
+def test_animation_arguments_are_checked(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
 def test_device_sah_of_huge_and_tiny_scenes():
     """The device SAH scales extents by the root's, so 1e20-unit scenes do not overflow."""
     from bvhcl.cost import sah_cost, sah_cost_device
