@@ -33,6 +33,8 @@ import time
 
 import numpy as np
 
+from .cli import positive_int
+
 SCHEMA = 1
 REFERENCE_METHOD = "sweep_sah"       # SAH ratios are taken against this builder's tree
 WIDTHS = {"bvh4": 4, "bvh8": 8}
@@ -795,11 +797,11 @@ def parse_args(argv):
     p.add_argument("--layouts", help="comma list of binary, bvh4, bvh8 (default: all there are)")
     p.add_argument("--devices", help="comma list of substrings of device names, e.g. "
                    "pthread,basic (default: every CPU device; Oclgrind never)")
-    p.add_argument("--threads", help="PoCL pthread thread counts, comma list "
-                   "(default: 1 and every core)")
-    p.add_argument("--rays", type=int, help="rays per ray set (default: 65536; quick 8192)")
-    p.add_argument("--runs", type=int, help="timed builds per row after the warm-up (default 5)")
-    p.add_argument("--trace-runs", type=int, help="timed traces per ray set (default 3)")
+    p.add_argument("--threads", type=_thread_counts, help="PoCL pthread thread counts, comma "
+                   "list (default: 1 and every core)")
+    p.add_argument("--rays", type=positive_int, help="rays per ray set (default: 65536; quick 8192)")
+    p.add_argument("--runs", type=positive_int, help="timed builds per row after the warm-up (default 5)")
+    p.add_argument("--trace-runs", type=positive_int, help="timed traces per ray set (default 3)")
     p.add_argument("--max-build-s", type=float, help="skip a method on a scene when its "
                    "extrapolated build time exceeds this (default 8; quick 2)")
     p.add_argument("--budget-min", type=float, help="wall-clock budget in minutes: the first "
@@ -815,8 +817,26 @@ def parse_args(argv):
     return p.parse_args(argv)
 
 
+def _thread_counts(text: str) -> list:
+    """argparse type of --threads: a comma list of integers >= 1."""
+    return [positive_int(t.strip()) for t in text.split(",")]
+
+
+def _read_results(out: pathlib.Path):
+    """(rows, meta) of OUT/results.json (--report-only); ValueError naming the file."""
+    path = out / "results.json"
+    try:
+        data = json.loads(path.read_text())
+        return list(data["rows"]), dict(data["meta"])
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file (run the benchmark first)") from None
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: not a bench results file ({type(e).__name__}: {e})") from None
+
+
 def main(argv=None) -> int:
-    """`bvhcl bench` entry point; argv without the program and subcommand names."""
+    """`bvhcl bench` entry point; argv without the program and subcommand names. Bad
+    input: argparse's usage error, or a ValueError (bvhcl.cli reports it in one line)."""
     args = parse_args(sys.argv[1:] if argv is None else list(argv))
     if args.list_devices:
         print(json.dumps(_describe_devices()))
@@ -826,37 +846,28 @@ def main(argv=None) -> int:
             return run_worker(json.load(f))
     out = pathlib.Path(args.out)
     if args.report_only:
-        data = json.loads((out / "results.json").read_text())
-        return _report(out, data["rows"], data["meta"], not args.no_plots)
+        return _report(out, *_read_results(out), not args.no_plots)
 
     import bvhcl
     preset = dict(PRESETS["quick" if args.quick else "full"])
     for k in ("rays", "runs", "trace_runs", "max_build_s", "budget_min"):
         if getattr(args, k) is not None:
             preset[k] = getattr(args, k)
-    if preset["rays"] < 1 or preset["runs"] < 1 or preset["trace_runs"] < 1:
-        raise SystemExit("bvhcl bench: --rays, --runs and --trace-runs must be positive")
     all_methods = bvhcl.methods()
     methods = [m.strip() for m in args.methods.split(",")] if args.methods else all_methods
     unknown = [m for m in methods if m not in all_methods]
     if unknown:
-        raise SystemExit(f"bvhcl bench: --methods: unknown {', '.join(unknown)} "
+        raise ValueError(f"--methods: unknown {', '.join(unknown)} "
                          f"(registered: {', '.join(all_methods)})")
     layouts = _layouts(args.layouts or preset["layouts"])
     cat = catalogue()
-    try:
-        scenes = select_scenes(args.scenes or preset["scenes"], cat, strict=bool(args.scenes))
-        sec_spec = args.secondary_scenes or (args.scenes if args.scenes else preset["secondary_scenes"])
-        secondary = scenes if sec_spec == "same" else select_scenes(
-            sec_spec, cat, strict=bool(args.secondary_scenes))
-        secondary = [s for s in secondary if s in cat]
-        threads = ([int(t) for t in args.threads.split(",")] if args.threads
-                   else sorted({1, os.cpu_count() or 1}))
-        if any(t < 1 for t in threads):
-            raise ValueError("--threads: thread counts must be >= 1")
-        configs = device_configs(list_devices(), args.devices, threads)
-    except ValueError as e:
-        raise SystemExit(f"bvhcl bench: {e}")
+    scenes = select_scenes(args.scenes or preset["scenes"], cat, strict=bool(args.scenes))
+    sec_spec = args.secondary_scenes or (args.scenes if args.scenes else preset["secondary_scenes"])
+    secondary = scenes if sec_spec == "same" else select_scenes(
+        sec_spec, cat, strict=bool(args.secondary_scenes))
+    secondary = [s for s in secondary if s in cat]
+    threads = args.threads or sorted({1, os.cpu_count() or 1})
+    configs = device_configs(list_devices(), args.devices, threads)
     if args.list:
         print("scenes:", ", ".join(f"{s} (~{cat[s]['est']})" for s in scenes))
         print("secondary scenes:", ", ".join(secondary))

@@ -21,7 +21,7 @@ from .device import Timer, get_device
 from .finalize import NODE_DTYPE, finalize
 from .geometry import (mesh_tri_scale, too_small_to_hit, tri8_bytes, tri_scale, upload,
                        warn_lost_faces, warn_too_small)
-from .mesh import Mesh, as_mesh
+from .mesh import Mesh, as_mesh, as_path
 from .synced import DeviceSyncedNodes
 
 FILE_FORMAT = "bvhcl-bvh"
@@ -169,6 +169,25 @@ class BVH(DeviceSyncedNodes):
                  vertices=self.mesh.vertices, faces=self.mesh.faces)
 
 
+def save_target(path) -> pathlib.Path:
+    """The file a save to `path` (str, bytes or os.PathLike) writes: symlinks resolved;
+    ValueError, before anything is built or written, for an empty path, a missing
+    directory or something there that is not a regular file."""
+    try:
+        name = os.fsdecode(path)
+    except TypeError:
+        raise ValueError(f"path: expected a file path, got {type(path).__name__}") from None
+    if not name:
+        raise ValueError("path: empty")
+    target = pathlib.Path(os.path.realpath(name))
+    if target.exists() and not target.is_file():
+        # the rename in save_npz would replace a FIFO, a device or a socket with a file
+        raise ValueError(f"path: {name} exists and is not a regular file")
+    if not target.parent.is_dir():
+        raise ValueError(f"path: {name}: directory {target.parent} does not exist")
+    return target
+
+
 def save_npz(path, meta: dict, **arrays):
     """meta (as JSON) and arrays into the .npz `path`, all or nothing where it can be: to
     a new temporary file beside the file (the target of a symlink) and renamed over it,
@@ -176,10 +195,7 @@ def save_npz(path, meta: dict, **arrays):
     was. Only a directory that refuses new files (permissions, read-only) gets the file
     written in place."""
     text = json.dumps(meta)                       # fails before any file is touched
-    target = pathlib.Path(os.path.realpath(path))
-    if target.exists() and not target.is_file():
-        # the rename below would replace a FIFO, a device or a socket with a file
-        raise ValueError(f"path: {path} exists and is not a regular file")
+    target = save_target(path)
     try:
         fd, tmp = _new_file_beside(target)
     except OSError as e:
@@ -221,7 +237,7 @@ def _new_file_beside(target: pathlib.Path):
 def load(path, device=None):
     """Reads a file written by BVH.save or WideBVH.save (a BVH or a WideBVH); ValueError
     for anything it does not understand."""
-    path = pathlib.Path(path)
+    path = as_path(path)
     data = read_npz(path)
     meta = read_meta(path, data)
     from . import wide

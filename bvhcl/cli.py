@@ -56,7 +56,9 @@ def cmd_devices(args):
 
 
 def cmd_build(args):
-    from .bvh import build
+    from .bvh import build, save_target
+    if args.out:
+        save_target(args.out)                 # a bad --out before the build, not after
     name, mesh = _load(args.mesh)
     bvh = build(mesh, method=args.method, leaf_size=args.leaf_size, device=args.device)
     if args.runs > 1:
@@ -178,7 +180,7 @@ def main(argv=None):
         return run_reporting_errors(f"bvhcl {argv[0]}", module.main, argv[1:])
     p = argparse.ArgumentParser(prog="bvhcl", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
-    sub.add_parser("devices", help="list OpenCL devices, CPU first")
+    dv = sub.add_parser("devices", help="list OpenCL devices, CPU first")
     b = sub.add_parser("build", help="build a BVH and print its stats and stage timings")
     b.add_argument("mesh", nargs="?", default="default")
     b.add_argument("--method", default="binned_sah" if "binned_sah" in methods() else "midpoint",
@@ -199,8 +201,9 @@ def main(argv=None):
     dm = sub.add_parser("demo", help="build + trace the bundled scene with every method")
     dm.add_argument("mesh", nargs="?", default="default")
     args, rest = p.parse_known_args(argv)
-    if rest:
-        p.error("unrecognized arguments: " + " ".join(rest))
+    if rest:        # with the subcommand's usage, which lists the options it has
+        {"devices": dv, "build": b, "trace": t, "demo": dm}.get(args.cmd, p).error(
+            "unrecognized arguments: " + " ".join(rest))
     handler = {"devices": cmd_devices, "build": cmd_build, "trace": cmd_trace, "demo": cmd_demo}
     return run_reporting_errors(f"bvhcl {args.cmd}", handler[args.cmd], args)
 

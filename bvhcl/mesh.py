@@ -7,6 +7,14 @@ import pathlib
 import numpy as np
 
 
+def as_path(path, what: str = "path") -> pathlib.Path:
+    """str, bytes or os.PathLike as a Path; ValueError naming `what` otherwise."""
+    try:
+        return pathlib.Path(os.fsdecode(path))
+    except TypeError:
+        raise ValueError(f"{what}: expected a file path, got {type(path).__name__}") from None
+
+
 class Mesh:
     """A triangle mesh: ``vertices`` (V, 3) float32, ``faces`` (F, 3) uint32.
 
@@ -34,14 +42,15 @@ class Mesh:
     def load(cls, path) -> "Mesh":
         """Anything trimesh loads; scenes are flattened into one mesh (transforms applied)."""
         import trimesh
-        path = pathlib.Path(path)
+        path = as_path(path, "mesh file")
         if not path.is_file():
             what = "is a directory, not a mesh file" if path.is_dir() else "does not exist"
             raise ValueError(f"mesh file {str(path)!r} {what}")
         try:
             tm = trimesh.load(str(path), force="mesh", process=False)
         except Exception as e:  # trimesh raises many types for broken files
-            raise ValueError(f"mesh file {str(path)!r} could not be read: {e}") from None
+            raise ValueError(f"mesh file {str(path)!r} could not be read "
+                             f"({type(e).__name__}: {e})") from None
         if not hasattr(tm, "faces") or len(getattr(tm, "faces", [])) == 0:
             if getattr(tm, "vertices", None) is None or len(tm.vertices) == 0:
                 return cls(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32))

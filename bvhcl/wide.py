@@ -23,7 +23,7 @@ from .builders import LeafPolicy
 from .cost import CostModel, box_areas
 from .device import Timer, get_device
 from .geometry import tri8_bytes, tri_scale
-from .mesh import Mesh
+from .mesh import Mesh, as_path
 from .synced import DeviceSyncedNodes
 from .prims import exclusive_scan
 from .traverse import (Hits, check_rays, miss_results, query_defines, raise_bad_rays, ray_buffers,
@@ -273,7 +273,7 @@ def load_wide(path, device=None, data=None) -> WideBVH:
     understand. `data`: the file's arrays when the caller (bvhcl.load) already read them."""
     from .bvh import (meta_int, check_arrays, check_format, checked_load, cost_and_policy,
                       read_meta, read_npz)
-    path = pathlib.Path(path)
+    path = as_path(path)
     # a warning from checked_load points at our caller's caller when bvhcl.load called
     stacklevel = 4 if data is None else 5
     if data is None:

@@ -59,11 +59,25 @@ def test_bad_input_is_one_error_line(tmp_path):
              (("build", "--device", "0:99"), "no such platform:device"),
              (("stress", "--small", "--cases", "flat", "--device", "99"), "index 99 out of range"),
              (("build", "--runs", "0"), "expected an integer >= 1"),
-             (("build", "--out", str(tmp_path / "no_dir" / "x.npz")), "cannot write"),
+             (("build", "--out", str(tmp_path / "no_dir" / "x.npz")), "does not exist"),
+             (("trace", "--leaf-size", "2"), "bvhcl trace: error: unrecognized arguments"),
+             (("bench", "--list", "--threads", "x"), "bvhcl bench: error: argument --threads"),
+             (("bench", "--list", "--threads", "0"), "expected an integer >= 1"),
+             (("bench", "--list", "--rays", "0"), "expected an integer >= 1"),
+             (("bench", "--list", "--methods", "nope"), "bvhcl bench: error: --methods"),
+             (("bench", "--list", "--scenes", "nope"), "bvhcl bench: error: --scenes"),
+             (("bench", "--list", "--devices", "nope"), "bvhcl bench: error: --devices"),
+             (("bench", "--report-only", "--out", str(tmp_path)), "results.json: no such file"),
              (("trace", "--n", "-5"), "expected an integer >= 1"),
              (("stress", "--small", "--cases", "flat", "--rays", "-1"), "expected an integer >= 1"),
              (("stress", "--small", "--cases", "flat", "--methods", "nosuch"), "unknown method")]
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "results.json").write_text("{}")
+    cases.append((("bench", "--report-only", "--out", str(tmp_path / "bad")),
+                  "not a bench results file"))
     for args, msg in cases:
         r = run(*args)
         assert r.returncode == 2, (args, r.stdout, r.stderr)
         assert msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+        if "--out" in args and args[0] == "build":
+            assert r.stdout == "", "the bad --out is found before the build"

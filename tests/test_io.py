@@ -89,7 +89,7 @@ def test_failed_save_keeps_the_existing_file(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert path.read_bytes() == before
     assert list(tmp_path.iterdir()) == [path]          # no temporary file left behind
-    with pytest.raises(OSError, match="cannot write"):
+    with pytest.raises(ValueError, match="no_such_dir does not exist"):
         bvh.save(tmp_path / "no_such_dir" / "t.npz")
 
 
@@ -129,6 +129,23 @@ def test_save_through_a_symlink_and_from_threads(tmp_path):
         t.join()
     assert errors == [] and bvhcl.load(tmp_path / "same.npz").mesh.n_faces == mesh.n_faces
     assert sorted(p.name for p in tmp_path.iterdir()) == ["link.npz", "real.npz", "same.npz"]
+
+
+def test_paths_as_bytes_and_bad_paths(tmp_path):
+    """Paths may be str, bytes or os.PathLike; an empty one, a missing directory or a
+    non-path is a ValueError naming it, with nothing written."""
+    bvh = bvhcl.build(scenes.icosphere(1))
+    for tree in (bvh, bvh.collapse(8)):
+        target = bytes(tmp_path / "t.npz")
+        tree.save(target)
+        assert bvhcl.load(target).n_nodes == tree.n_nodes
+        for bad, match in (("", "path: empty"), (3, "expected a file path, got int"),
+                           (tmp_path / "no" / "x.npz", "directory .* does not exist")):
+            with pytest.raises(ValueError, match=match):
+                tree.save(bad)
+    with pytest.raises(ValueError, match="expected a file path"):
+        bvhcl.load(3.5)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["t.npz"]
 
 
 def test_save_refuses_what_is_not_a_regular_file(tmp_path):
