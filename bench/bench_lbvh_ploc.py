@@ -1,9 +1,9 @@
 """LBVH and PLOC benchmarks, Embree measured in the same run.
 
 1. LBVH build of icosphere(8) (1.31M triangles) against Embree's build, per stage
-   (bounds upload, morton, sort, hierarchy = one bottom-up walk building the hierarchy
-   with its bounds and SAH collapse, finalize = layout + reorder), for morton_bits 30
-   and 63.
+   (bounds = centroids, morton, sort, hierarchy = the triangles gathered into Morton
+   order with their boxes and one bottom-up walk building the hierarchy with its bounds
+   and SAH collapse, finalize = layout), for morton_bits 30 and 63.
 2. For every mesh in ../shared/meshes (or BVHCL_MESHES): SAH of LBVH (also with one
    treelet round, treelet_rounds=1) and PLOC relative
    to the best SAH builder registered (sweep_sah, else binned_sah, else midpoint), PLOC's
@@ -106,11 +106,11 @@ def section_lbvh(runs, emb_runs, lines):
         lines.append(f"| {bits} | {row} | {dev * 1e3:.1f} | {wall * 1e3:.1f} | "
                      f"{wall / emb:.3f} (1/{emb / wall:.1f}) | {bvh.stats()['sah']:.2f} |")
         print(lines[-1], flush=True)
-    lines += ["", "Stage times in ms (device profiling); `bounds` is the triangle upload "
-              "(boxes, centroids) plus the centroid bounds reduction, `hierarchy` the boxes "
-              "gathered into Morton order and the one bottom-up walk that builds the tree "
-              "with its bounds and SAH collapse, `finalize` the canonical layout + triangle "
-              "reorder.", ""]
+    lines += ["", "Stage times in ms (device profiling); `bounds` is the triangles' centroids "
+              "plus their bounds' reduction, `hierarchy` the triangles gathered into Morton "
+              "order (the leaf order) with their boxes, and the one bottom-up walk that "
+              "builds the tree with its bounds and SAH collapse, `finalize` the canonical "
+              "layout.", ""]
 
 
 def ploc_merges_only_sah(mesh) -> float:
