@@ -53,6 +53,11 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
         nodes, n_nodes, prims, depth = _emit_range(geom, tree, bu, ks, timer)
     else:
         nodes, n_nodes, prims, depth = _emit_breadth_first(geom, tree, bu, ks, timer)
+    if tree.tris is not None and not tree.contiguous:
+        # the breadth-first emit lays the leaves out anew: a builder's triangles in
+        # prim_order would no longer be in leaf order
+        raise RuntimeError("RawTree.tris given for a tree finalize lays out breadth first "
+                           "(a builder bug)")
     tris = tree.tris if tree.tris is not None else gather_triangles(dev, geom, prims, timer)
     # the nodes are read back only when the host looks at them (bvhcl.synced: 28 MB and
     # ~6.6 ms for icosphere(8), ~7% of an LBVH build, which a build-and-trace never
