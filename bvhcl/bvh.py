@@ -380,7 +380,41 @@ def check_shape(nodes, prim_ids, mesh: Mesh, dtype, dtype_name: str) -> bool:
         return False
     if n == 0:
         raise InvalidBVH("no nodes for a non-empty mesh")
+    if prim_ids.dtype != np.uint32 or prim_ids.ndim != 1:
+        raise InvalidBVH(f"prim_ids have dtype {prim_ids.dtype} and {prim_ids.ndim} "
+                         "dimension(s), expected one dimension of uint32")
+    if int(prim_ids.max()) >= F:                 # before any bincount: no huge allocation
+        raise InvalidBVH(f"prim_ids: entry {int(np.argmax(prim_ids >= F))} is "
+                         f"{int(prim_ids.max())}, past the {F} faces")
     return True
+
+
+def uncovered_message(s: int, cover: int, starts, ends, name) -> str:
+    """The message for primitive slot s covered by `cover` leaves (not 1): named after a
+    leaf that covers it, else the leaf that ends at the gap or the next one after it;
+    starts, ends: the leaves' ranges, name(j): how leaf j is called."""
+    own = np.flatnonzero((starts <= s) & (s < ends))
+    if not len(own):
+        own = np.flatnonzero(ends == s)
+    if not len(own):
+        after = np.flatnonzero(starts > s)
+        own = after[np.argsort(starts[after], kind="stable")[:1]]
+    where = name(int(own[0])) if len(own) else "a leaf"
+    return f"{where}: primitive slot {s} is covered by {cover} leaves"
+
+
+def check_tight(lo, hi, exact_lo, exact_hi, where) -> None:
+    """Bounds no looser than the exact ones (contained is checked before): the contract
+    allows growth by rounding, a few ulps; a box grown beyond (to 1e30, say) made a tree
+    pick other triangle units and normalised its SAH by the wrong area."""
+    tol_lo = 4 * np.spacing(np.abs(exact_lo).astype(np.float32))
+    tol_hi = 4 * np.spacing(np.abs(exact_hi).astype(np.float32))
+    loose = (lo < exact_lo - tol_lo).any(-1) | (hi > exact_hi + tol_hi).any(-1)
+    loose |= ~np.isfinite(lo).all(-1) | ~np.isfinite(hi).all(-1)
+    if loose.any():
+        k = int(np.flatnonzero(loose)[0])
+        raise InvalidBVH(f"{where(k)}: box {lo[k].tolist()} .. {hi[k].tolist()} is looser than "
+                         f"its contents' bounds {exact_lo[k].tolist()} .. {exact_hi[k].tolist()}")
 
 
 def validate_tree(nodes, prim_ids, mesh: Mesh):
@@ -418,12 +452,10 @@ def validate_tree(nodes, prim_ids, mesh: Mesh):
     cover = np.cumsum(cover)[:F]
     if (cover != 1).any():
         s = int(np.flatnonzero(cover != 1)[0])
-        owners = np.flatnonzero(~inner & (first <= s) & (s < first + count))
-        k = int(owners[0]) if len(owners) else int(np.flatnonzero(~inner)[0])
-        raise InvalidBVH(f"node {k}: primitive slot {s} is covered by {cover[s]} leaves")
-    if len(prim_ids) and int(prim_ids.max()) >= F:     # before bincount: no huge allocation
-        raise InvalidBVH(f"prim_ids: entry {int(np.argmax(prim_ids >= F))} is "
-                         f"{int(prim_ids.max())}, past the {F} faces")
+        leaves = np.flatnonzero(~inner)
+        raise InvalidBVH(uncovered_message(s, int(cover[s]), first[leaves],
+                                           first[leaves] + count[leaves],
+                                           lambda j: f"node {leaves[j]}"))
     seen = np.bincount(prim_ids.astype(np.int64), minlength=F)
     if len(seen) > F or (seen != 1).any():
         f = int(np.flatnonzero(seen != 1)[0])
@@ -447,7 +479,20 @@ def validate_tree(nodes, prim_ids, mesh: Mesh):
         if bad.any():
             k = int(par[np.flatnonzero(bad)].min())
             raise InvalidBVH(f"node {k}: box does not contain its child's box")
-    return
+    # exact bounds of every subtree, bottom up a level at a time (children follow their
+    # parents, so the levels from the root come out in one pass each)
+    elo, ehi = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32)
+    elo[leaf], ehi[leaf] = llo, lhi
+    levels, level = [], np.zeros(1, np.int64)
+    while len(level):
+        levels.append(level)
+        kids = first[level[inner[level]]]
+        level = np.concatenate([kids, kids + 1])
+    for level in reversed(levels):
+        p = level[inner[level]]
+        elo[p] = np.minimum(elo[first[p]], elo[first[p] + 1])
+        ehi[p] = np.maximum(ehi[first[p]], ehi[first[p] + 1])
+    check_tight(nodes["lo"], nodes["hi"], elo, ehi, lambda k: f"node {k}")
 
 
 MAX_FACES = 1 << 30      # kernels/bottom_up.h COUNT_TAG, binned_sah.cl ID_TAG

@@ -85,7 +85,7 @@ def radix_sort(dev: Device, keys, values, n: int, key_bits: int = 32, timer: Tim
     stays in cache: 1.31M pairs of 30-bit Morton codes ~13 -> ~8.5 ms (interleaved),
     random keys alike. A bucket of more than n / MSD_SKEW pairs would leave one core a
     large share of the work, out of cache: then (one read of the top digit's counts
-    decides), below MSD_MIN and on GPUs, LSD passes of 8 bits over the whole array."""
+    decides), below MSD_MIN and off CPUs, LSD passes of 8 bits over the whole array."""
     key_dtype = np.dtype(key_dtype)
     if n <= 1:
         return keys, values
@@ -113,9 +113,10 @@ def radix_sort(dev: Device, keys, values, n: int, key_bits: int = 32, timer: Tim
         return True
 
     low = key_bits - 8
-    # not on GPUs: radix_local's 16 KB of counters per work-item would spill there (and
-    # the whole sort is laid out for a CPU's few long work-items)
-    if low > 0 and n >= MSD_MIN and not dev.is_gpu and \
+    # CPUs only (and Oclgrind, which checks it): radix_local's 16 KB of counters per
+    # work-item would spill on a GPU (and the whole sort is laid out for a CPU's few
+    # long work-items)
+    if low > 0 and n >= MSD_MIN and (dev.is_cpu or dev.is_oclgrind) and \
             scatter(keys, values, k2, v2, low, 8, check_skew=True):
         passes = -(-low // LOCAL_DIGIT_BITS)
         dev.run(ks["radix_local"], 256, k2, v2, keys, values, n, hist, nblocks,

@@ -320,7 +320,7 @@ def wide_depths(nodes) -> np.ndarray:
 
 def validate_wide(nodes, prim_ids, mesh: Mesh, width: int):
     """The wide-node contract, checked with numpy; InvalidBVH at the first broken node."""
-    from .bvh import InvalidBVH, check_shape
+    from .bvh import InvalidBVH, check_shape, check_tight, uncovered_message
     F, n, W = mesh.n_faces, len(nodes), width
     if not check_shape(nodes, prim_ids, mesh, wide_dtype(W), f"wide_dtype({W})"):
         return
@@ -360,9 +360,10 @@ def validate_wide(nodes, prim_ids, mesh: Mesh, width: int):
     cover = np.cumsum(cover)[:F]
     if (cover != 1).any():
         s = int(np.flatnonzero(cover != 1)[0])
-        owner = np.flatnonzero((leaf & (child <= s) & (s < child + count)).any(1))
-        k = int(owner[0]) if len(owner) else 0
-        raise InvalidBVH(f"wide node {k}: primitive slot {s} is covered by {cover[s]} leaves")
+        rows, cols = np.nonzero(leaf)
+        raise InvalidBVH(uncovered_message(s, int(cover[s]), child[rows, cols],
+                                           child[rows, cols] + count[rows, cols],
+                                           lambda j: f"wide node {rows[j]}, slot {cols[j]}"))
     seen = np.bincount(prim_ids.astype(np.int64), minlength=F)
     if len(seen) > F or (seen != 1).any():
         f = int(np.flatnonzero(seen != 1)[0])
@@ -390,6 +391,25 @@ def validate_wide(nodes, prim_ids, mesh: Mesh, width: int):
     if bad.any():
         raise InvalidBVH(f"wide node {int(rows[bad].min())}: child box does not contain its "
                          f"node's children")
+    # exact bounds of every slot's contents, bottom up a level at a time (children
+    # follow their parents); a slot holds no looser a box (bvh.check_tight)
+    exact = np.full((n, W, 6), np.nan, np.float32)
+    lr, lcol = np.nonzero(leaf)
+    order = np.argsort(child[lr, lcol], kind="stable")
+    exact[lr[order], lcol[order], :3], exact[lr[order], lcol[order], 3:] = llo, lhi
+    levels, level = [], np.zeros(1, np.int64)
+    while len(level):
+        levels.append(level)
+        level = child[level][inner[level]]
+    for level in reversed(levels):
+        r, c = np.nonzero(inner[level])
+        kid = exact[child[level][r, c]]                   # (k, W, 6), NaN in empty slots
+        used = ~empty[child[level][r, c]][..., None]
+        exact[level[r], c, :3] = np.where(used, kid[..., :3], np.inf).min(1)
+        exact[level[r], c, 3:] = np.where(used, kid[..., 3:], -np.inf).max(1)
+    used = ~empty
+    check_tight(box[used][:, :3], box[used][:, 3:], exact[used][:, :3], exact[used][:, 3:],
+                lambda k: "wide node {}, slot {}".format(*(int(x[k]) for x in np.nonzero(used))))
 
 
 # --- traversal ---------------------------------------------------------------------

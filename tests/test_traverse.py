@@ -376,15 +376,18 @@ def test_detail_lost_after_a_refit_or_a_load_is_warned(wide, tmp_path):
 
 @pytest.mark.parametrize("wide", [False, True])
 def test_load_takes_the_units_from_the_mesh_not_a_loose_root_box(wide, tmp_path):
-    """validate accepts a saved root box grown to 1e30 (it contains the tree), but the
-    units taken from it lost every hit: load takes them from the mesh."""
+    """A saved root box grown to 1e30 (it contains the tree) picked units in which every
+    ray missed: validate refuses a box looser than its contents' bounds (beyond a few
+    ulps of rounding, which the contract allows), so load does, and load takes the
+    units from the mesh anyway."""
     mesh = scenes.icosphere(3)
     tree = bvhcl.build(mesh)
     tree = tree.collapse(8) if wide else tree
     tree.save(tmp_path / "t.npz")
     with np.load(tmp_path / "t.npz") as z:
         data = {k: z[k] for k in z.files}
-    nodes = data["nodes"].copy()
+    original = data["nodes"]
+    nodes = original.copy()
     if wide:
         used = nodes[0]["count"] > 0
         used |= nodes[0]["child"] != 0xFFFFFFFF
@@ -394,8 +397,18 @@ def test_load_takes_the_units_from_the_mesh_not_a_loose_root_box(wide, tmp_path)
         nodes[0]["lo"] = -1e30
     data["nodes"] = nodes
     np.savez(tmp_path / "loose.npz", **data)
+    with pytest.raises(ValueError, match="node 0.*looser than its contents"):
+        bvhcl.load(tmp_path / "loose.npz")
+    # a few ulps of outward rounding load, in the mesh's units
+    nodes = original.copy()
+    if wide:
+        nodes[0]["lo_x"][used] = np.nextafter(nodes[0]["lo_x"][used], np.float32(-np.inf))
+    else:
+        nodes[0]["lo"] = np.nextafter(nodes[0]["lo"], np.float32(-np.inf))
+    data["nodes"] = nodes
+    np.savez(tmp_path / "rounded.npz", **data)
     o, d = rays.random_rays(mesh, 500, seed=2)
-    loaded = bvhcl.load(tmp_path / "loose.npz")
+    loaded = bvhcl.load(tmp_path / "rounded.npz")
     assert loaded.tri_scale == 1.0
     assert compare_hits(loaded.intersect(o, d), brute_force(mesh, o, d))["mismatches"] == 0
 
