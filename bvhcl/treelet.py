@@ -24,6 +24,12 @@ from .cost import integer_in
 
 TREELET_LEAVES = 7
 ROUNDS_MAX = 3
+# work-items per work-group of the walk: each has ~2-3 KB of private arrays (the
+# subsets' costs and areas), and PoCL's work-group function keeps those of all its
+# work-items (a 126 KB stack frame at 64); in groups of 8 the walk took 12-18% less on
+# Sponza and the bunny (interleaved in one process, trees identical), within noise of
+# 64 on turbine_blade and engine_2cylinder
+LOCAL = 8
 
 
 def check_rounds(rounds) -> int:
@@ -73,5 +79,5 @@ def restructure(dev, raw, n_raw: int, leaf_begin: int, leaf_end: int, bottom_up,
         dev.run(raw_parents, n_raw, raw, n_raw, parent, timer=timer, stage=stage)
         dev.run(ks["treelet_walk"], leaf_end - leaf_begin, raw, leaf_begin, leaf_end, parent,
                 dev.zeros(4 * n_raw), bottom_up.box, bottom_up.meta, *rule, pairs, first,
-                timer=timer, stage=stage)
+                local=LOCAL, timer=timer, stage=stage)
 
