@@ -69,7 +69,9 @@ def sort_blocks(n: int) -> tuple[int, int]:
     return block, (n + block - 1) // block
 
 
-MSD_MIN = 1 << 16        # pairs: from here radix_sort scatters by the top digit first
+MSD_MIN = 1 << 17        # pairs: from here radix_sort scatters by the top digit first
+                         # (random 30-bit keys, wall: 70k 1.8 against 1.4 ms, 100k even,
+                         # 200k 2.3 against 3.7; narrower digits for small buckets lost)
 MSD_SKEW = 8             # ... unless a bucket holds more than n / MSD_SKEW pairs
 LOCAL_DIGIT_BITS = 12    # kernels/prims.cl radix_local's widest digit
 
@@ -80,9 +82,9 @@ def radix_sort(dev: Device, keys, values, n: int, key_bits: int = 32, timer: Tim
     keys. Returns (keys, values) buffers holding the result: the inputs or scratch
     buffers of the same size (ping-pong). key_dtype: np.uint32 or np.uint64.
 
-    From MSD_MIN pairs: one pass by the top 8 bits into 256 buckets, then each bucket
-    sorted by its low bits in its own work-item (kernels/prims.cl radix_local), where it
-    stays in cache: 1.31M pairs of 30-bit Morton codes ~13 -> ~8.5 ms (interleaved),
+    From MSD_MIN (128k) pairs: one pass by the top 8 bits into 256 buckets, then each
+    bucket sorted by its low bits in its own work-item (kernels/prims.cl radix_local),
+    where it stays in cache: 1.31M pairs of 30-bit Morton codes ~13 -> ~8.5 ms (interleaved),
     random keys alike. A bucket of more than n / MSD_SKEW pairs would leave one core a
     large share of the work, out of cache: then (one read of the top digit's counts
     decides), below MSD_MIN and off CPUs, LSD passes of 8 bits over the whole array."""
