@@ -2,7 +2,9 @@
 returns a RawTree; the shared finalize turns every raw tree into the canonical BVH.
 
 Each builder registers its own options with their defaults; build() rejects unknown
-options by name."""
+options by name. A builder that reads no per-face boxes says so (register's
+needs_boxes): the upload then computes centroids only (LBVH, whose leaf-order gather
+makes the boxes it needs)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
