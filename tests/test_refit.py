@@ -446,16 +446,8 @@ def test_refit_kernels_clean_under_oclgrind():
     """Full and partial refit, binary and wide, under Oclgrind: no out-of-bounds access,
     no data race, no API misuse (the report parser is test_oclgrind's)."""
     import json
-    import os
-    import subprocess
-    import sys
-    from test_oclgrind import oclgrind_device, reports
-    if oclgrind_device() is None:
-        pytest.skip("Oclgrind platform not installed")
-    env = dict(os.environ, OCLGRIND_DATA_RACES="1", OCLGRIND_CHECK_API="1")
-    env.pop("BVHCL_DEVICE", None)
-    p = subprocess.run([sys.executable, "-c", OCLGRIND_SCRIPT], env=env, capture_output=True,
-                       text=True, timeout=300)
+    from test_oclgrind import reports, run_under_oclgrind
+    p = run_under_oclgrind(OCLGRIND_SCRIPT)
     assert p.returncode == 0, p.stderr[-3000:]
     assert json.loads(p.stdout.strip().splitlines()[-1]).count("WideBVH") == 4
     found = [(w, k) for w, k in reports(p.stderr) if k.startswith("refit")]
