@@ -846,7 +846,12 @@ def main(argv=None) -> int:
             return run_worker(json.load(f))
     out = pathlib.Path(args.out)
     if args.report_only:
-        return _report(out, *_read_results(out), not args.no_plots)
+        rows, meta = _read_results(out)
+        try:
+            return _report(out, rows, meta, not args.no_plots)
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
+            raise ValueError(f"{out / 'results.json'}: not a bench results file "
+                             f"({type(e).__name__}: {e})") from None
 
     import bvhcl
     preset = dict(PRESETS["quick" if args.quick else "full"])

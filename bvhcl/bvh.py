@@ -357,9 +357,10 @@ def checked_load(path, make, depths, what: str, stacklevel: int = 4):
             raise InvalidBVH("recorded depth does not match the tree")
     except (InvalidBVH, KeyError, ValueError, TypeError) as e:
         raise ValueError(f"{path}: corrupt bvhcl {what}file: {e}") from None
-    # the triangles' units from the mesh, not from the saved root box: validate accepts
-    # any box that contains its subtree, and a root grown to 1e30 picked units in which
-    # every ray missed. Faces too small to be hit in them are reported, as by build.
+    # the triangles' units from the mesh, not from the saved root box (a root grown to
+    # 1e30 picked units in which every ray missed, when validate still accepted any box
+    # that contains its subtree). Faces too small to be hit in them are reported, as by
+    # build.
     tree.tri_scale = mesh_tri_scale(tree.mesh)
     warn_lost_faces(tree.mesh, tree.tri_scale, stacklevel)
     return tree

@@ -57,7 +57,7 @@ def cmd_devices(args):
 
 def cmd_build(args):
     from .bvh import build, save_target
-    if args.out:
+    if args.out is not None:
         save_target(args.out)                 # a bad --out before the build, not after
     name, mesh = _load(args.mesh)
     bvh = build(mesh, method=args.method, leaf_size=args.leaf_size, device=args.device)
@@ -73,7 +73,7 @@ def cmd_build(args):
     for k, v in bvh.timings.items():
         print(f"    {k:14s} {v * 1e3:9.2f}")
     print(f"  compile (first build, s) {bvh.compile_seconds:.2f}")
-    if args.out:
+    if args.out is not None:
         bvh.save(args.out)
         print(f"saved {args.out}")
 

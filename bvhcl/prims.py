@@ -84,8 +84,8 @@ def radix_sort(dev: Device, keys, values, n: int, key_bits: int = 32, timer: Tim
 
     From MSD_MIN (128k) pairs: one pass by the top 8 bits into 256 buckets, then each
     bucket sorted by its low bits in its own work-item (kernels/prims.cl radix_local),
-    where it stays in cache: 1.31M pairs of 30-bit Morton codes ~13 -> ~8.5 ms (interleaved),
-    random keys alike. A bucket of more than n / MSD_SKEW pairs would leave one core a
+    where it stays in cache: the sort stage of icosphere(8)'s LBVH build 11.3-11.8 ->
+    7.5-7.7 ms (alternating processes), random keys alike. A bucket of more than n / MSD_SKEW pairs would leave one core a
     large share of the work, out of cache: then (one read of the top digit's counts
     decides), below MSD_MIN and off CPUs, LSD passes of 8 bits over the whole array."""
     key_dtype = np.dtype(key_dtype)

@@ -80,8 +80,8 @@ kernel void gather_boxes(global const Box *boxes, global const uint *prim_order,
  * float8, streamed (bvh.h STREAM_STORE): one work-item per slot wrote 9 scalars at a
  * stride and took 6.5-8 ms on icosphere(8), this 4.6-4.9 (plain stores: 6.5). With
  * write_boxes, also the faces' boxes in that order (of the corners as given), from the
- * corners it has read anyway: LBVH's walk reads them, and prim_bounds plus gather_boxes
- * took ~2.6 ms more on icosphere(8) (interleaved). */
+ * corners it has read anyway: LBVH's walk reads them, and gather_boxes plus a separate
+ * gather_triangles took ~2.6 ms more on icosphere(8) (interleaved). */
 kernel void gather_triangles(global const float *vertices, global const uint *faces,
                              global const uint *prim_order, uint n, global float8 *tri8,
                              uint write_boxes, global Box *boxes)

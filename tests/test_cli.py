@@ -71,10 +71,12 @@ def test_bad_input_is_one_error_line(tmp_path):
              (("trace", "--n", "-5"), "expected an integer >= 1"),
              (("stress", "--small", "--cases", "flat", "--rays", "-1"), "expected an integer >= 1"),
              (("stress", "--small", "--cases", "flat", "--methods", "nosuch"), "unknown method")]
-    (tmp_path / "bad").mkdir()
-    (tmp_path / "bad" / "results.json").write_text("{}")
-    cases.append((("bench", "--report-only", "--out", str(tmp_path / "bad")),
-                  "not a bench results file"))
+    for k, text in enumerate(("{}", '{"rows": [1], "meta": {}}', '{"rows": [], "meta": {}}')):
+        (tmp_path / f"bad{k}").mkdir()
+        (tmp_path / f"bad{k}" / "results.json").write_text(text)
+        cases.append((("bench", "--report-only", "--out", str(tmp_path / f"bad{k}")),
+                      "not a bench results file"))
+    cases.append((("build", "--out", ""), "path: empty"))
     for args, msg in cases:
         r = run(*args)
         assert r.returncode == 2, (args, r.stdout, r.stderr)

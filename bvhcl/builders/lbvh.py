@@ -2,8 +2,8 @@
 (bvhcl.geometry.morton_codes), a device radix sort of (code, primitive) pairs, then
 the binary radix tree of the sorted codes and finalize's bottom-up pass (bounds, counts,
 SAH cost, leaf collapse) in one walk from the leaves (Apetrei 2014, kernels/lbvh.cl
-lbvh_apetrei); finalize then only lays the tree out. On icosphere(8) the walk takes
-~26 ms where Karras's top-down search (lbvh_karras, 32 ms; it builds the same tree bit
+lbvh_apetrei); finalize then only lays the tree out. On icosphere(8) the walk took
+~26 ms (~15 ms since) where Karras's top-down search (lbvh_karras, 32 ms; it builds the same tree bit
 for bit and is the tests' reference) plus finalize's parent links and bottom-up pass
 took ~59 ms. Stage "hierarchy" is that walk and the gather of the triangles into
 Morton order, which is the leaf order (finalize keeps them), with the boxes the walk
