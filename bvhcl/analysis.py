@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .device import Timer, get_device
-from .geometry import BOX_DTYPE, reduce_bounds, upload
+from .geometry import BOX_DTYPE, upload
 from .mesh import as_mesh
 from .prims import exclusive_scan
 
@@ -24,8 +24,8 @@ def analyze(mesh, device=None) -> dict:
     dev = get_device(device)
     timer = Timer()
     geom = upload(dev, mesh, timer)
-    box = dev.read(reduce_bounds(dev, geom.boxes, n, timer), BOX_DTYPE, 1)[0]
-    cbox = dev.read(reduce_bounds(dev, geom.centroids, n, timer, points=True), BOX_DTYPE, 1)[0]
+    box = dev.read(geom.bounds, BOX_DTYPE, 1)[0]
+    cbox = dev.read(geom.centroid_bounds, BOX_DTYPE, 1)[0]
     flags = dev.empty(4 * n)
     dev.run(dev.kernels("analysis.cl")["degenerate_flags"], n, geom.vertices, geom.faces, n, flags,
             timer=timer, stage="analysis")

@@ -24,12 +24,18 @@ def stream_local(dev: Device) -> int:
     return min(STREAM_LOCAL, dev.max_local) if dev.is_cpu else 64
 
 
+BOUNDS_CHUNK = 64   # faces per work-item of prim_bounds / prim_centroids (each writes
+                    # its chunk's bounds: the scene's come from n / 64 partial boxes)
+
+
 @dataclass
 class Geometry:
-    """What builders see: n primitives' centroids (float4[n]) and boxes (Box[n]), plus
-    the uploaded mesh for finalize and traversal. upload computes both in one pass, or
-    the centroids alone for a builder that reads no per-face boxes (Builder.needs_boxes);
-    boxes are then computed on first use."""
+    """What builders see: n primitives' centroids (float4[n]) and boxes (Box[n]), and
+    the scene's bounds of both (`bounds`, `centroid_bounds`: device buffers of one Box),
+    plus the uploaded mesh for finalize and traversal. upload computes boxes and
+    centroids in one pass, or the centroids alone for a builder that reads no per-face
+    boxes (Builder.needs_boxes); boxes are then computed on first use. The pass leaves
+    each chunk's bounds behind, so the scene's need no pass over every face again."""
     dev: Device
     n: int
     vertices: object
@@ -38,15 +44,50 @@ class Geometry:
     area_scale: float         # power of two: scaled_area's s (kernels/bvh.h, area_scale())
     timer: Timer
     _boxes: object = None
+    _parts: dict = None       # "bounds" / "centroid_bounds" -> chunk partials, then the Box
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.n // BOUNDS_CHUNK)
 
     @property
     def boxes(self):
         if self._boxes is None:
             self._boxes = self.dev.empty(32 * self.n)
-            self.dev.run(self.dev.kernels("geometry.cl")["prim_bounds"], self.n, self.vertices,
-                         self.faces, self.n, self._boxes, self.centroids,
-                         local=stream_local(self.dev), timer=self.timer, stage="bounds")
+            parts = {k: self.dev.empty(32 * self.n_chunks) for k in ("bounds", "centroid_bounds")}
+            self._run("prim_bounds", self._boxes, self.centroids, parts["bounds"],
+                      parts["centroid_bounds"])
+            self._parts = {k: (v, False) for k, v in parts.items()}
         return self._boxes
+
+    def _centroids_only(self):
+        part = self.dev.empty(32 * self.n_chunks)
+        self._run("prim_centroids", self.centroids, part)
+        self._parts = {"centroid_bounds": (part, False)}
+
+    def _run(self, kernel, *outs):
+        self.dev.run(self.dev.kernels("geometry.cl")[kernel], self.n_chunks, self.vertices,
+                     self.faces, self.n, BOUNDS_CHUNK, *outs, local=64, timer=self.timer,
+                     stage="bounds")
+
+    def _reduced(self, key):
+        if key not in self._parts:
+            self.boxes                  # noqa: B018  (the boxes' pass leaves their bounds)
+        buf, done = self._parts[key]
+        if not done:
+            buf = reduce_bounds(self.dev, buf, self.n_chunks, self.timer)
+            self._parts[key] = (buf, True)
+        return buf
+
+    @property
+    def bounds(self):
+        """The scene's box (a device Box[1])."""
+        return self._reduced("bounds")
+
+    @property
+    def centroid_bounds(self):
+        """The box of the faces' centroids (box centres; a device Box[1])."""
+        return self._reduced("centroid_bounds")
 
 
 def upload(dev: Device, mesh: Mesh, timer: Timer, boxes: bool = True) -> Geometry:
@@ -59,8 +100,7 @@ def upload(dev: Device, mesh: Mesh, timer: Timer, boxes: bool = True) -> Geometr
     if boxes:
         geom.boxes                  # noqa: B018  (prim_bounds: boxes and centroids at once)
     else:
-        dev.run(dev.kernels("geometry.cl")["prim_centroids"], n, vbuf, fbuf, n, geom.centroids,
-                local=stream_local(dev), timer=timer, stage="bounds")
+        geom._centroids_only()
     return geom
 
 
@@ -89,17 +129,16 @@ def area_scale(vertices) -> float:
     return math.ldexp(1.0, max(-125, min(125, AREA_TOP + 1 - e)))
 
 
-def reduce_bounds(dev: Device, buf, n: int, timer: Timer, points: bool = False):
-    """Union of n boxes (or of n float4 points) into a device buffer holding one Box."""
-    ks = dev.kernels("geometry.cl")
-    kernel = ks["reduce_points" if points else "reduce_boxes"]
+def reduce_bounds(dev: Device, buf, n: int, timer: Timer):
+    """Union of n boxes into a device buffer holding one Box."""
+    kernel = dev.kernels("geometry.cl")["reduce_boxes"]
     while True:
         groups = max(1, (n + REDUCE_CHUNK - 1) // REDUCE_CHUNK)
         out = dev.empty(32 * groups)
         dev.run(kernel, groups, buf, n, REDUCE_CHUNK, out, timer=timer, stage="bounds")
         if groups == 1:
             return out
-        buf, n, kernel = out, groups, ks["reduce_boxes"]
+        buf, n = out, groups
 
 
 def gather_boxes(dev: Device, geom: Geometry, prim_order, timer: Timer, stage: str):
@@ -273,7 +312,7 @@ def morton_codes(dev: Device, geom: Geometry, bits: int, timer: Timer, stage: st
     the centroid bounds picks the live axes."""
     bits = check_morton_bits(bits)
     n = geom.n
-    cb = dev.read(reduce_bounds(dev, geom.centroids, n, timer, points=True), BOX_DTYPE, 1)[0]
+    cb = dev.read(geom.centroid_bounds, BOX_DTYPE, 1)[0]
     rows, k, max_q = morton_axes(cb["lo"], cb["hi"], bits)
     ks = dev.kernels("geometry.cl", MORTON_BITS=bits)
     codes = dev.empty((8 if bits > 32 else 4) * n)

@@ -2,37 +2,54 @@
 #include "bvh.h"
 #include "degenerate.h"
 
-kernel void prim_bounds(global const float *vertices, global const uint *faces, uint n,
-                        global Box *boxes, global float4 *centroids)
+/* Per-face boxes and centroids, one work-item per chunk of `chunk` faces, each also
+ * writing its chunk's bounds of both (part_boxes, part_centroids: reduce_boxes takes
+ * them to the scene's box and centroid box without reading every face's again: a pass
+ * over 21-42 MB less on icosphere(8), ~1 ms). WITH_BOXES 0: centroids alone, for the
+ * builders that read no per-face boxes (LBVH: its walk reads them from
+ * gather_triangles), 16 bytes a face written instead of 48. */
+inline void prim_chunk(global const float *vertices, global const uint *faces, uint n, uint chunk,
+                       bool with_boxes, global Box *boxes, global float4 *centroids,
+                       global Box *part_boxes, global Box *part_centroids)
 {
-    uint i = get_global_id(0);
-    if (i < n) {
-        uint3 f = load_face(faces, i);
-        float4 a = load_point(vertices, f.x), b = load_point(vertices, f.y);
-        float4 c = load_point(vertices, f.z);
-        Box box;
-        box.lo = vmin4(vmin4(a, b), c);
-        box.hi = vmax4(vmax4(a, b), c);
-        STREAM_STORE(box.lo, &boxes[i].lo);
-        STREAM_STORE(box.hi, &boxes[i].hi);
-        STREAM_STORE(0.5f * (box.lo + box.hi), centroids + i);
+    uint g = get_global_id(0);
+    uint b = g * chunk;
+    if (b < n) {
+        uint e = min(n, b + chunk);
+        Box cb = box_empty(), bb = box_empty();
+        for (uint i = b; i < e; ++i) {
+            uint3 f = load_face(faces, i);
+            float4 p = load_point(vertices, f.x), q = load_point(vertices, f.y);
+            float4 r = load_point(vertices, f.z);
+            float4 lo = vmin4(vmin4(p, q), r), hi = vmax4(vmax4(p, q), r);
+            float4 c = 0.5f * (lo + hi);
+            if (with_boxes) {
+                STREAM_STORE(lo, &boxes[i].lo);
+                STREAM_STORE(hi, &boxes[i].hi);
+                bb.lo = vmin4(bb.lo, lo);
+                bb.hi = vmax4(bb.hi, hi);
+            }
+            STREAM_STORE(c, centroids + i);
+            cb.lo = vmin4(cb.lo, c);
+            cb.hi = vmax4(cb.hi, c);
+        }
+        part_centroids[g] = cb;
+        if (with_boxes) part_boxes[g] = bb;
     }
     STREAM_FENCE();
 }
 
-/* Centroids alone, for the builders that read no per-face boxes (LBVH: its walk reads
- * them from gather_triangles): 16 bytes a face written instead of 48. */
-kernel void prim_centroids(global const float *vertices, global const uint *faces, uint n,
-                           global float4 *centroids)
+kernel void prim_bounds(global const float *vertices, global const uint *faces, uint n,
+                        uint chunk, global Box *boxes, global float4 *centroids,
+                        global Box *part_boxes, global Box *part_centroids)
 {
-    uint i = get_global_id(0);
-    if (i < n) {
-        uint3 f = load_face(faces, i);
-        float4 a = load_point(vertices, f.x), b = load_point(vertices, f.y);
-        float4 c = load_point(vertices, f.z);
-        STREAM_STORE(0.5f * (vmin4(vmin4(a, b), c) + vmax4(vmax4(a, b), c)), centroids + i);
-    }
-    STREAM_FENCE();
+    prim_chunk(vertices, faces, n, chunk, true, boxes, centroids, part_boxes, part_centroids);
+}
+
+kernel void prim_centroids(global const float *vertices, global const uint *faces, uint n,
+                           uint chunk, global float4 *centroids, global Box *part_centroids)
+{
+    prim_chunk(vertices, faces, n, chunk, false, 0, centroids, 0, part_centroids);
 }
 
 /* One work-item per chunk of boxes; run again on the partials to reach one box. */
@@ -44,20 +61,6 @@ kernel void reduce_boxes(global const Box *boxes, uint n, uint chunk, global Box
     uint end = min(n, begin + chunk);
     Box acc = box_empty();
     for (uint i = begin; i < end; ++i) acc = box_union(acc, boxes[i]);
-    partial[g] = acc;
-}
-
-kernel void reduce_points(global const float4 *points, uint n, uint chunk, global Box *partial)
-{
-    uint g = get_global_id(0);
-    uint begin = g * chunk;
-    if (begin >= n) return;
-    uint end = min(n, begin + chunk);
-    Box acc = box_empty();
-    for (uint i = begin; i < end; ++i) {
-        acc.lo = vmin4(acc.lo, points[i]);
-        acc.hi = vmax4(acc.hi, points[i]);
-    }
     partial[g] = acc;
 }
 

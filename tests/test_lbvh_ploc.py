@@ -102,6 +102,25 @@ def test_centroid_only_upload_and_gathered_boxes_match_prim_bounds(device):
     assert (read4(lazy.boxes, 2) == read4(full.boxes, 2)).all()      # computed on use
 
 
+@pytest.mark.parametrize("n", [1, 63, 64, 65, 5000])
+@pytest.mark.parametrize("with_boxes", [True, False])
+def test_scene_bounds_from_the_chunk_partials(device, n, with_boxes):
+    """Geometry.bounds and centroid_bounds, reduced from the bounds pass's per-chunk
+    partials (BOUNDS_CHUNK faces a work-item), are numpy's min/max of the boxes and of
+    the box centres, whichever pass made them, chunk sizes around the faces' count."""
+    rng = np.random.default_rng(n)
+    tri = rng.uniform(-3, 5, (n, 3, 3)).astype(np.float32)
+    mesh = bvhcl.Mesh.from_triangles(tri)
+    geom = geometry.upload(device, mesh, Timer(), boxes=with_boxes)
+    box = lambda buf: device.read(buf, geometry.BOX_DTYPE, 1)[0]
+    lo, hi = tri.min(axis=1), tri.max(axis=1)
+    cen = 0.5 * (lo + hi)
+    c = box(geom.centroid_bounds)
+    assert (c["lo"][:3] == cen.min(axis=0)).all() and (c["hi"][:3] == cen.max(axis=0)).all()
+    b = box(geom.bounds)
+    assert (b["lo"][:3] == lo.min(axis=0)).all() and (b["hi"][:3] == hi.max(axis=0)).all()
+
+
 @pytest.mark.parametrize("bits, scale", [(30, 1e-30), (63, 1e-22), (63, 1e-35)])
 def test_morton_codes_of_tiny_extents_are_ordered(device, bits, scale):
     """2^bits / extent overflows float32 for tiny scenes: the rows are clamped to FLT_MAX

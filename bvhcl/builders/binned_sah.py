@@ -54,7 +54,6 @@ import numpy as np
 import pyopencl as cl
 
 from ..cost import integer_in
-from ..geometry import reduce_bounds
 from ..prims import exclusive_scan
 from . import RawTree, register
 
@@ -96,8 +95,8 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
     dev.run(ks["init_records"], n, n, geom.boxes, rec[0], timer=timer, stage="setup")
     prim_order = dev.empty(4 * n)
     raw = dev.empty(8 * max(1, 2 * n - 1))
-    cb_root = reduce_bounds(dev, geom.centroids, n, timer, points=True)   # box centres
-    root_box = reduce_bounds(dev, geom.boxes, n, timer)
+    cb_root = geom.centroid_bounds          # of the box centres
+    root_box = geom.bounds
 
     cap_f = n // small_max + 2                       # large nodes of one level are disjoint
     cap_t = n // TASK_SIZE + cap_f + 2
