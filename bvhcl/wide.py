@@ -374,13 +374,13 @@ def validate_wide(nodes, prim_ids, mesh: Mesh, width: int):
     rows, cols = np.nonzero(leaf)
     starts = child[rows, cols]
     order = np.argsort(starts, kind="stable")
-    rows, cols, starts = rows[order], cols[order], starts[order]
+    lrows, lcols, starts = rows[order], cols[order], starts[order]
     llo = np.minimum.reduceat(tlo, starts, axis=0)
     lhi = np.maximum.reduceat(thi, starts, axis=0)
-    b = box[rows, cols]
+    b = box[lrows, lcols]
     bad = (b[:, :3] > llo).any(1) | (b[:, 3:] < lhi).any(1)
     if bad.any():
-        raise InvalidBVH(f"wide node {int(rows[bad].min())}: leaf box does not contain its triangles")
+        raise InvalidBVH(f"wide node {int(lrows[bad].min())}: leaf box does not contain its triangles")
     rows, cols = np.nonzero(inner)
     c = child[rows, cols]
     valid_c = ~empty[c]
@@ -394,9 +394,7 @@ def validate_wide(nodes, prim_ids, mesh: Mesh, width: int):
     # exact bounds of every slot's contents, bottom up a level at a time (children
     # follow their parents); a slot holds no looser a box (bvh.check_tight)
     exact = np.full((n, W, 6), np.nan, np.float32)
-    lr, lcol = np.nonzero(leaf)
-    order = np.argsort(child[lr, lcol], kind="stable")
-    exact[lr[order], lcol[order], :3], exact[lr[order], lcol[order], 3:] = llo, lhi
+    exact[lrows, lcols, :3], exact[lrows, lcols, 3:] = llo, lhi
     levels, level = [], np.zeros(1, np.int64)
     while len(level):
         levels.append(level)
@@ -407,9 +405,9 @@ def validate_wide(nodes, prim_ids, mesh: Mesh, width: int):
         used = ~empty[child[level][r, c]][..., None]
         exact[level[r], c, :3] = np.where(used, kid[..., :3], np.inf).min(1)
         exact[level[r], c, 3:] = np.where(used, kid[..., 3:], -np.inf).max(1)
-    used = ~empty
-    check_tight(box[used][:, :3], box[used][:, 3:], exact[used][:, :3], exact[used][:, 3:],
-                lambda k: "wide node {}, slot {}".format(*(int(x[k]) for x in np.nonzero(used))))
+    ur, uc = np.nonzero(~empty)
+    check_tight(box[ur, uc, :3], box[ur, uc, 3:], exact[ur, uc, :3], exact[ur, uc, 3:],
+                lambda k: f"wide node {ur[k]}, slot {uc[k]}")
 
 
 # --- traversal ---------------------------------------------------------------------
