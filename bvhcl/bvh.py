@@ -173,12 +173,7 @@ def save_target(path) -> pathlib.Path:
     """The file a save to `path` (str, bytes or os.PathLike) writes: symlinks resolved;
     ValueError, before anything is built or written, for an empty path, a missing
     directory or something there that is not a regular file."""
-    try:
-        name = os.fsdecode(path)
-    except TypeError:
-        raise ValueError(f"path: expected a file path, got {type(path).__name__}") from None
-    if not name:
-        raise ValueError("path: empty")
+    name = str(as_path(path))
     target = pathlib.Path(os.path.realpath(name))
     if target.exists() and not target.is_file():
         # the rename in save_npz would replace a FIFO, a device or a socket with a file

@@ -8,11 +8,15 @@ import numpy as np
 
 
 def as_path(path, what: str = "path") -> pathlib.Path:
-    """str, bytes or os.PathLike as a Path; ValueError naming `what` otherwise."""
+    """str, bytes or os.PathLike as a Path; ValueError naming `what` for anything else
+    and for an empty path (which Path would take for the current directory)."""
     try:
-        return pathlib.Path(os.fsdecode(path))
+        name = os.fsdecode(path)
     except TypeError:
         raise ValueError(f"{what}: expected a file path, got {type(path).__name__}") from None
+    if not name:
+        raise ValueError(f"{what}: empty")
+    return pathlib.Path(name)
 
 
 class Mesh:
