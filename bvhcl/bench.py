@@ -822,15 +822,16 @@ def _thread_counts(text: str) -> list:
     return [positive_int(t.strip()) for t in text.split(",")]
 
 
-def _read_results(out: pathlib.Path):
-    """(rows, meta) of OUT/results.json (--report-only); ValueError naming the file."""
+def _report_only(out: pathlib.Path, plots: bool) -> int:
+    """--report-only: summary and plots from OUT/results.json; ValueError naming the
+    file when it is missing or not what the benchmark writes."""
     path = out / "results.json"
     try:
         data = json.loads(path.read_text())
-        return list(data["rows"]), dict(data["meta"])
+        return _report(out, list(data["rows"]), dict(data["meta"]), plots)
     except FileNotFoundError:
         raise ValueError(f"{path}: no such file (run the benchmark first)") from None
-    except (ValueError, KeyError, TypeError) as e:
+    except (ValueError, KeyError, TypeError, AttributeError, IndexError) as e:
         raise ValueError(f"{path}: not a bench results file ({type(e).__name__}: {e})") from None
 
 
@@ -846,12 +847,7 @@ def main(argv=None) -> int:
             return run_worker(json.load(f))
     out = pathlib.Path(args.out)
     if args.report_only:
-        rows, meta = _read_results(out)
-        try:
-            return _report(out, rows, meta, not args.no_plots)
-        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
-            raise ValueError(f"{out / 'results.json'}: not a bench results file "
-                             f"({type(e).__name__}: {e})") from None
+        return _report_only(out, not args.no_plots)
 
     import bvhcl
     preset = dict(PRESETS["quick" if args.quick else "full"])
