@@ -1,7 +1,8 @@
 """Textbook binned SAH in numpy, against bvhcl's binned_sah and the sweep: is a mesh's
 8-bin loss the binning's or the kernels'?
 
-    .venv/bin/python bench/bench_binned_reference.py [MESH ...] [--sweep-above N ...]
+    .venv/bin/python bench/bench_binned_reference.py [MESH ...] [--bins K ...]
+        [--sweep-above N ...] [--widen F ...]
 
 Top-down on the host: in every node, K equal-width bins per axis over the centroid
 bounds, the K-1 boundaries costed (C_trav = C_isect = 1, unnormalised as in
@@ -9,9 +10,10 @@ kernels/binned_sah.cl) and the cheapest taken; a leaf at <= 4 triangles, or when
 is cheaper and it has <= 8 (the default LeafPolicy). No exact small-node splits, no
 fewer bins in small nodes, no finalize collapse: the algorithm as the issue states it.
 K = 0 is the sweep (every boundary between sorted centroids). --sweep-above N also
-sweeps every node of more than N triangles, to see which levels hold the loss. Prints
-each tree's SAH relative to the host sweep, beside bvhcl's binned_sah. Slow (pure
-numpy): meshes up to ~100k triangles. Default mesh: japanese_bridge_garden.
+sweeps every node of more than N triangles, to see which levels hold the loss; --widen F
+bins 8 over centroid bounds grown by F of a bin at each end (every boundary moved).
+Prints each tree's SAH relative to the host sweep, beside bvhcl's binned_sah. Slow
+(pure numpy): meshes up to ~100k triangles. Default mesh: japanese_bridge_garden.
 """
 from __future__ import annotations
 
@@ -40,8 +42,10 @@ def prefix_suffix(lo, hi):
     return left[:-1], right[1:]
 
 
-def best_split(blo, bhi, c, bins):
-    """(cost, left mask) of the cheapest split of one node, or (inf, None)."""
+def best_split(blo, bhi, c, bins, widen=0.0):
+    """(cost, left mask) of the cheapest split of one node, or (inf, None); widen: the
+    bins span the centroid bounds grown by this fraction of a bin at each end (0: the
+    textbook's), which moves every boundary."""
     n = len(c)
     best = (np.inf, None)
     clo, chi = c.min(0), c.max(0)
@@ -60,7 +64,9 @@ def best_split(blo, bhi, c, bins):
                 left[order[: j + 1]] = True
                 best = (cost[j], left)
             continue
-        k = np.clip(((c[:, a] - clo[a]) * (bins * (1 - 1e-6) / ext)).astype(int), 0, bins - 1)
+        pad = widen * ext / bins
+        k = np.clip(((c[:, a] - (clo[a] - pad)) * (bins * (1 - 1e-6) / (ext + 2 * pad)))
+                    .astype(int), 0, bins - 1)
         count = np.bincount(k, minlength=bins)
         lo = np.full((bins, 3), np.inf)
         hi = np.full((bins, 3), -np.inf)
@@ -77,7 +83,7 @@ def best_split(blo, bhi, c, bins):
     return best
 
 
-def tree_sah(blo, bhi, bins, sweep_above=None):
+def tree_sah(blo, bhi, bins, sweep_above=None, widen=0.0):
     """Normalised SAH (bvhcl.cost) of the top-down tree over triangle boxes blo, bhi."""
     cen = 0.5 * (blo + bhi)
     total = 0.0
@@ -90,7 +96,7 @@ def tree_sah(blo, bhi, bins, sweep_above=None):
             total += n * area
             continue
         k = 0 if sweep_above is not None and n > sweep_above else bins
-        cost, left = best_split(blo[idx], bhi[idx], cen[idx], k)
+        cost, left = best_split(blo[idx], bhi[idx], cen[idx], k, widen)
         if left is None:                       # all centroids coincide: object median
             if n <= MAX_LEAF:
                 total += n * area
@@ -110,6 +116,8 @@ def main(argv=None):
     ap.add_argument("--bins", type=int, nargs="*", default=[8, 16, 32])
     ap.add_argument("--sweep-above", type=int, nargs="*", default=[],
                     help="also: 8 bins with the sweep in nodes of more than N triangles")
+    ap.add_argument("--widen", type=float, nargs="*", default=[],
+                    help="also: 8 bins over centroid bounds grown by F of a bin at each end")
     args = ap.parse_args(argv)
     for name in args.meshes:
         mesh = load_scene(name)
@@ -126,6 +134,9 @@ def main(argv=None):
         for above in args.sweep_above:
             ref = tree_sah(blo, bhi, 8, sweep_above=above)
             print(f"    8 bins, sweep above {above:,}: {100 * (ref / sweep - 1):+.2f}%")
+        for widen in args.widen:
+            ref = tree_sah(blo, bhi, 8, widen=widen)
+            print(f"    8 bins, range widened {widen:g} bin each end: {100 * (ref / sweep - 1):+.2f}%")
 
 
 if __name__ == "__main__":

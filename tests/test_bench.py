@@ -165,3 +165,11 @@ def test_textbook_binned_reference_matches_the_builders():
     assert ref.tree_sah(lo, hi, 8) > 0
     assert ref.tree_sah(lo, hi, 8, sweep_above=0) == pytest.approx(sweep)
     assert ref.tree_sah(lo[:3], hi[:3], 8) == pytest.approx(3.0)     # one leaf of 3
+    # --widen: 0 is the textbook's bins; a widened range moves the boundaries: centroids
+    # 0, 1, 2, 3 in 3 bins split 2 | 2 at the middle boundary, or 1 | 3 with the range
+    # grown by one bin at each end (bins of 5/3 over [-1, 4]: 0 alone below 2/3)
+    assert ref.tree_sah(lo, hi, 8, widen=0.0) == ref.tree_sah(lo, hi, 8)
+    c = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3.0, 0, 0]])
+    blo, bhi = c - [0.1, 1, 1], c + [0.1, 1, 1]
+    assert ref.best_split(blo, bhi, c, 3)[1].sum() == 2
+    assert ref.best_split(blo, bhi, c, 3, widen=1.0)[1].sum() in (1, 3)
