@@ -11,8 +11,15 @@
 #endif
 
 /* 1 + 2 gamma(3): the far distance of a slab test widened so rounding never drops a
- * box that the ray really enters (Ize 2013; PBRT's gamma bound). */
+ * box that the ray really enters (Ize 2013; PBRT's gamma bound). Widened means away from
+ * the near side: a negative far distance (a box behind the origin, reached with
+ * tmin < 0) is scaled towards 0 instead, by at most 1 - 2 gamma(3) (scaling it by
+ * ROBUST_FAR lost every flat box behind the origin). T: the float type of f. A far
+ * distance >= 0 is scaled exactly as before; with tmin >= 0 a negative one fails
+ * anyway, so hits with tmin >= 0 are unchanged. */
 #define ROBUST_FAR 1.00000036f
+#define ROBUST_FAR_NEG 0.9999995f
+#define ROBUST_WIDEN(f, T) ((f) * ((f) < (T)(0.0f) ? (T)(ROBUST_FAR_NEG) : (T)(ROBUST_FAR)))
 
 /* The triangle test runs in tri8's units: the tree's tri_scale s (a power of two,
  * bvhcl.geometry.tri_scale) times the mesh's. Scaling by a power of two is exact, and
@@ -99,8 +106,8 @@ inline bool box_hit(global const float4 *nodes4, uint node, const Ray *r, float 
     float3 tn = ((r->neg ? hi : lo) - r->org) * r->inv;
     float3 tf = ((r->neg ? lo : hi) - r->org) * r->inv;
     float n = RAY_MAX(tn.z, RAY_MAX(tn.y, RAY_MAX(tn.x, tmin)));
-    float f = RAY_MIN(tf.z, RAY_MIN(tf.y, RAY_MIN(tf.x, INFINITY))) * ROBUST_FAR;
-    f = RAY_MIN(f, tmax);
+    float f = RAY_MIN(tf.z, RAY_MIN(tf.y, RAY_MIN(tf.x, INFINITY)));
+    f = RAY_MIN(ROBUST_WIDEN(f, float), tmax);
     *tnear = n;
     return n <= f;
 }

@@ -44,7 +44,7 @@ ALWAYS_INLINE uint children_hit(global const float4 *nodes4, uint first, const R
     float8 tf = ((q->neg ? lo : hi) - q->org) * q->inv;
     float2 n = RAY_MAX(tn.s26, RAY_MAX(tn.s15, RAY_MAX(tn.s04, (float2)(tmin))));
     float2 f = RAY_MIN(tf.s26, RAY_MIN(tf.s15, RAY_MIN(tf.s04, (float2)(INFINITY))));
-    f = RAY_MIN(f * ROBUST_FAR, (float2)(tmax));
+    f = RAY_MIN(ROBUST_WIDEN(f, float2), (float2)(tmax));
     *tl = n.x;
     *tr = n.y;
     return (n.x <= f.x ? 1u : 0u) | (n.y <= f.y ? 2u : 0u);

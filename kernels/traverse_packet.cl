@@ -239,7 +239,7 @@ ALWAYS_INLINE void walk_packet(global const float *wnodes, global const float8 *
             float8 tf = OP_MIN((fx - pk->ox) * pk->ix, (float8)(INFINITY));
             tf = OP_MIN((fy - pk->oy) * pk->iy, tf);
             tf = OP_MIN((fz - pk->oz) * pk->iz, tf);
-            tf = OP_MIN(tf * ROBUST_FAR, s->best);
+            tf = OP_MIN(ROBUST_WIDEN(tf, float8), s->best);
             int8 h = (tn <= tf) & lm;
             if (!MASK8(h)) continue;
             hits[c] = h;

@@ -110,7 +110,7 @@ ALWAYS_INLINE void wide_walk(global const floatW *wnodes, global const float8 *t
         floatW tf = OP_MIN((p[fx] - ox) * ix, (floatW)(INFINITY));
         tf = OP_MIN((p[fy] - oy) * iy, tf);
         tf = OP_MIN((p[fz] - oz) * iz, tf);
-        tf = OP_MIN(tf * ROBUST_FAR, (floatW)(best));
+        tf = OP_MIN(ROBUST_WIDEN(tf, floatW), (floatW)(best));
         /* through uint pointers: child and count as floats would be denormals, which a
          * flush-to-zero device may zero */
         uintW child = ((global const uintW *)(p + 6))[0];

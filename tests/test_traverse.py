@@ -66,6 +66,39 @@ def test_steps(sphere, method):
     assert h.steps[:, 0].max() <= len(bvhs[method].nodes)
 
 
+@pytest.mark.parametrize("method", ["binned_sah", "lbvh"])
+def test_negative_tmin_finds_hits_behind_the_origin(method):
+    """tmin < 0 reaches hits behind the origin in every layout and both queries. The slab
+    test widened a negative far distance away from 0, which shrank the interval: a flat
+    box behind the origin (near = far) was never entered and every hit in a flat scene
+    behind the rays was lost (reviewer's repro: a square at z = 0, ray up from z = 1,
+    tmin = -10: t = inf instead of -1)."""
+    rng = np.random.default_rng(3)
+    flat = scenes.grid(16, 16)                                   # z = 0, x, y in [0, 1]
+    o = np.column_stack([rng.uniform(0.01, 0.99, (400, 2)), rng.uniform(0.5, 3, 400)])
+    o = o.astype(np.float32)
+    d = np.broadcast_to(np.float32([0, 0, 1]), o.shape)
+    closed = scenes.icosphere(3)                                  # from inside, looking out
+    oc = rng.uniform(-0.3, 0.3, (400, 3)).astype(np.float32)
+    dc = rng.normal(size=(400, 3))
+    dc = (dc / np.linalg.norm(dc, axis=1, keepdims=True)).astype(np.float32)
+    for mesh, oo, dd in ((flat, o, d), (closed, oc, dc)):
+        want = brute_force(mesh, oo, dd, tmin=-10.0, tmax=0.0)
+        sure = want.prim >= 0           # float64 Moeller-Trumbore can slip through an edge
+        assert sure.mean() > 0.98
+        bvh = bvhcl.build(mesh, method=method)
+        trees = [(bvh, {})] + [(bvh.collapse(w, cm), {"packets": p}) for w in (4, 8)
+                               for cm in ("sah", "greedy") for p in (True, False)]
+        for tree, kw in trees:
+            got = tree.intersect(oo, dd, tmin=-10.0, tmax=0.0, **kw)
+            assert (got.prim >= 0).all(), (tree, kw)       # watertight: every ray hits
+            assert (got.prim[sure] == want.prim[sure]).all(), (tree, kw)
+            assert np.allclose(got.t[sure], want.t[sure], rtol=1e-5, atol=1e-6)
+            assert tree.occluded(oo, dd, tmin=-10.0, tmax=0.0, **kw).all()
+            if mesh is flat:            # the plane ahead of rays turned down is not behind
+                assert (tree.intersect(oo, -dd, tmin=-10.0, tmax=0.0, **kw).prim == -1).all()
+
+
 def test_axis_parallel_rays_on_box():
     """Axis-parallel rays (zero direction components), including rays that lie exactly in
     the planes of box faces and through edges and vertices of a closed box mesh."""
