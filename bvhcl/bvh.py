@@ -537,9 +537,9 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
     if mesh.n_faces >= MAX_FACES:
         raise ValueError(f"mesh: {mesh.n_faces} faces; bvhcl builds at most {MAX_FACES - 1} "
                          "(primitive ids and counts are 30-bit on the device)")
-    if mesh.n_faces == 0:
+    if mesh.n_faces == 0:                     # no tree, no kernel launch: timings as one leaf's
         return BVH(mesh, np.zeros(0, NODE_DTYPE), np.zeros(0, np.uint32), 0, method, opts,
-                   cost, policy, device=dev)
+                   cost, policy, timings={"total": 0.0, "wall": 0.0}, device=dev)
     if mesh.n_faces <= policy.leaf_size:      # one leaf: no builder, no kernel launch
         bvh = BVH(mesh, single_leaf(mesh), np.arange(mesh.n_faces, dtype=np.uint32), 0, method,
                   opts, cost, policy, timings={"total": 0.0, "wall": 0.0}, device=dev)

@@ -39,7 +39,11 @@ def real_number(name: str, v) -> float:
     strings included)."""
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
         raise ValueError(f"{name}: expected a number, got {v!r}")
-    return float(v)
+    try:
+        return float(v)
+    except OverflowError:                     # an int beyond float range: 10**400
+        raise ValueError(f"{name}: an integer of {len(str(abs(int(v))))} digits is beyond "
+                         "float range") from None
 
 
 def box_areas(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

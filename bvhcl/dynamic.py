@@ -53,6 +53,7 @@ EXPLORE_EVERY = 20        # rebuild (and re-measure the growth) at least every 2
 # ~0.5% a frame: bench_refit's cloth took 9-12% longer under `auto` than under
 # always-refit when every rebuild's tree was taken).
 KEEP_MARGIN = 0.02
+RAYS_PER_FRAME_MAX = 2 ** 53   # exact as a float: the cost model multiplies by it
 
 
 def default_method() -> str:
@@ -89,8 +90,10 @@ class DynamicBVH:
         if policy not in POLICIES:
             raise ValueError(f"policy: expected one of {', '.join(POLICIES)}, got {policy!r}")
         if isinstance(rays_per_frame, (bool, np.bool_)) or \
-                not (isinstance(rays_per_frame, (int, np.integer)) and rays_per_frame >= 0):
-            raise ValueError(f"rays_per_frame: expected a non-negative integer, got {rays_per_frame!r}")
+                not (isinstance(rays_per_frame, (int, np.integer)) and
+                     0 <= rays_per_frame <= RAYS_PER_FRAME_MAX):
+            raise ValueError("rays_per_frame: expected an integer from 0 to 2**53, got "
+                             f"{rays_per_frame!r}")
         if trace_cost is not None:
             trace_cost = real_number("trace_cost", trace_cost)
             if not (np.isfinite(trace_cost) and trace_cost > 0):
@@ -99,7 +102,7 @@ class DynamicBVH:
             max_degradation = real_number("max_degradation", max_degradation)
             if not max_degradation >= 1:
                 raise ValueError(f"max_degradation: expected a number >= 1 or None, got {max_degradation!r}")
-        self.method = method or default_method()
+        self.method = method if method is not None else default_method()   # build checks it
         self.policy = policy
         self.rays_per_frame = int(rays_per_frame)
         self.trace_cost = trace_cost
@@ -156,12 +159,22 @@ class DynamicBVH:
 
     def record_trace(self, seconds: float, n_rays: int):
         """Reports a trace of n_rays on the current tree that took `seconds`: the auto
-        policy's trace cost follows these measurements (running mean of recent ones)."""
+        policy's trace cost follows these measurements (running mean of recent ones).
+        seconds: a finite number >= 0, n_rays: an integer >= 0 (ValueError otherwise);
+        a trace of no rays or no time changes nothing. An inf here once turned the policy's
+        extra-cost sum into NaN, and it refitted for good however far the tree degraded."""
+        seconds = real_number("seconds", seconds)
+        if not (np.isfinite(seconds) and seconds >= 0):
+            raise ValueError(f"seconds: expected a finite number >= 0, got {seconds!r}")
+        if isinstance(n_rays, (bool, np.bool_)) or \
+                not (isinstance(n_rays, (int, np.integer)) and n_rays >= 0):
+            raise ValueError(f"n_rays: expected an integer >= 0, got {n_rays!r}")
         s = _sah(self.bvh)
-        if n_rays <= 0 or s <= 0 or not seconds > 0:
+        if n_rays == 0 or s <= 0 or seconds == 0:
             return
-        c = seconds / (n_rays * s)
-        self.trace_cost = c if self.trace_cost is None else 0.5 * (self.trace_cost + c)
+        c = seconds / (float(n_rays) * s)
+        if np.isfinite(c) and c > 0:
+            self.trace_cost = c if self.trace_cost is None else 0.5 * (self.trace_cost + c)
 
     # --- frames -------------------------------------------------------------------------
     def update(self, vertices, changed=None) -> BVH:
@@ -218,7 +231,10 @@ class DynamicBVH:
             # (it also counts changes a fresh build would see, so it over-rebuilds)
             d = degradation if self._growth is None else \
                 1.0 + max(self._growth, 0.0) * self._since_build
-            excess = (self.trace_cost or 0.0) * self.rays_per_frame * sah * (1.0 - 1.0 / d)
+            # only a degraded tree adds (d == 1 with an inf rate made NaN, which no
+            # comparison ever passes: the policy then refitted for good)
+            excess = (self.trace_cost or 0.0) * self.rays_per_frame * sah * (1.0 - 1.0 / d) \
+                if d > 1 else 0.0
             self._excess += excess
             if self._since_build == 1:
                 self._first_excess = excess

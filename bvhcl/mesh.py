@@ -108,7 +108,7 @@ def as_mesh(obj, faces=None) -> Mesh:
         return Mesh(obj, faces)
     if isinstance(obj, Mesh):
         return obj
-    if isinstance(obj, (str, os.PathLike)):
+    if isinstance(obj, (str, bytes, os.PathLike)):
         return Mesh.load(obj)
     if isinstance(obj, tuple) and len(obj) == 2:
         return Mesh(*obj)

@@ -6,6 +6,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .device import Device
+from .cost import real_number
 from .mesh import is_real_dtype
 
 STACK_SIZES = (32, 64, 128, 256)   # few sizes: each one is a separate compiled program
@@ -63,7 +64,7 @@ def check_rays(origins, directions, tmin, tmax, finite=True):
     lims = []
     for name, lim in (("tmin", tmin), ("tmax", tmax)):
         if isinstance(lim, int) and not isinstance(lim, bool):
-            lim = float(lim)                  # beyond int64 numpy would make an object
+            lim = real_number(name, lim)      # beyond int64 numpy would make an object
         a = _as_array(name, lim)
         if not is_real_dtype(a.dtype):
             raise ValueError(f"{name}: expected a real number or array, got "

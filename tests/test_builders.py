@@ -166,6 +166,19 @@ def test_unknown_method_and_option():
         bvhcl.build(mesh, method="midpoint", leaf_size=0)
     with pytest.raises(ValueError, match="traversal_cost"):
         bvhcl.build(mesh, method="midpoint", traversal_cost=-1)
+    # not a name at all: a ValueError naming the argument, not "unhashable type: 'list'"
+    with pytest.raises(ValueError, match=r"method: unknown builder \['lbvh'\]"):
+        bvhcl.build(mesh, ["lbvh"])
+    with pytest.raises(ValueError, match=r"quality: expected one of .*got \['high'\]"):
+        bvhcl.build(mesh, "auto", quality=["high"])
+
+
+def test_an_empty_mesh_has_timings():
+    """A mesh without faces builds no tree and launches nothing, but reports timings as a
+    one-leaf build does (the CLI's demo read timings["wall"] and crashed on it)."""
+    for faces in (0, 2):
+        mesh = bvhcl.Mesh(np.zeros((3, 3)), np.array([[0, 1, 2]] * faces).reshape(-1, 3))
+        assert bvhcl.build(mesh, method="lbvh").timings == {"total": 0.0, "wall": 0.0}
 
 
 def test_too_many_faces_is_a_clear_error(monkeypatch):

@@ -49,6 +49,15 @@ def test_bad_method_is_an_error():
     assert r.returncode != 0 and "invalid choice" in r.stderr
 
 
+def test_demo_of_a_mesh_without_faces(tmp_path):
+    """An empty mesh file: demo reports it (its builds used to have no timings: KeyError)."""
+    empty = tmp_path / "empty.obj"
+    empty.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    out = run("demo", str(empty))
+    assert out.returncode == 0, out.stderr
+    assert "Traceback" not in out.stderr
+
+
 def test_bad_input_is_one_error_line(tmp_path):
     # what the library refuses, and bad counts, end in "bvhcl <cmd>: error: ..." with
     # status 2, as argparse's own errors do, never in a traceback

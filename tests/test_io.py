@@ -131,10 +131,20 @@ def test_save_through_a_symlink_and_from_threads(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["link.npz", "real.npz", "same.npz"]
 
 
+def _write_obj(path, mesh):
+    with open(path, "w") as f:
+        f.writelines(f"v {x} {y} {z}\n" for x, y, z in mesh.vertices)
+        f.writelines(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in mesh.faces)
+
+
 def test_paths_as_bytes_and_bad_paths(tmp_path):
     """Paths may be str, bytes or os.PathLike; an empty one, a missing directory or a
     non-path is a ValueError naming it, with nothing written."""
     bvh = bvhcl.build(scenes.icosphere(1))
+    mesh_file = tmp_path / "m.obj"                 # build() takes a bytes path too
+    _write_obj(mesh_file, bvh.mesh)
+    assert bvhcl.build(bytes(mesh_file)).n_nodes == bvhcl.build(str(mesh_file)).n_nodes
+    mesh_file.unlink()
     for tree in (bvh, bvh.collapse(8)):
         target = bytes(tmp_path / "t.npz")
         tree.save(target)

@@ -318,6 +318,35 @@ def test_dynamic_fixed_policies():
         bvhcl.DynamicBVH(anim.mesh, policy="sometimes")
 
 
+def test_dynamic_record_trace_is_checked_and_an_overflowing_cost_still_rebuilds():
+    """record_trace refuses what is not a measurement; an inf rate (trace_cost * rays * SAH
+    overflowing) on an unmoved frame once made the extra-cost sum inf * 0 = NaN, and the
+    auto policy refitted for good while the tree degraded ~4x (reviewer's repro)."""
+    boom = animation.explosion(frames=8, subdivisions=3, fragments=12)
+    dyn = bvhcl.DynamicBVH(boom.mesh, method="lbvh", trace_cost=1e-9)
+    for args, msg in (((float("inf"), 10), "seconds: expected a finite"),
+                      (("a", 10), "seconds: expected a number"),
+                      ((-1.0, 10), "seconds: expected a finite"),
+                      ((1.0, None), "n_rays: expected an integer"),
+                      ((1.0, True), "n_rays: expected an integer"),
+                      ((1.0, 2.5), "n_rays: expected an integer"),
+                      ((1.0, -3), "n_rays: expected an integer")):
+        with pytest.raises(ValueError, match=msg):
+            dyn.record_trace(*args)
+    assert dyn.trace_cost == 1e-9
+    dyn.record_trace(0.0, 10)                    # no time, or no rays: nothing measured
+    dyn.record_trace(1.0, 0)
+    assert dyn.trace_cost == 1e-9
+    dyn.record_trace(1e-3, 1000)
+    assert dyn.trace_cost > 1e-9
+    dyn = bvhcl.DynamicBVH(boom.mesh, method="lbvh", trace_cost=1e303)
+    dyn.update(boom.mesh.vertices)               # unmoved: degradation 1
+    for k in range(1, 8):
+        dyn.update(boom.frame(k))
+    assert dyn._excess == dyn._excess            # not NaN
+    assert dyn.rebuilds >= 3, dyn.history
+
+
 def test_dynamic_auto_refits_small_and_rebuilds_large():
     # a cloth that barely moves, with few rays per frame: a rebuild never pays
     cloth = animation.cloth(16, frames=10, amplitude=0.005)
@@ -483,7 +512,10 @@ def test_dynamic_and_empty_changed_arguments_are_checked():
     mesh = scenes.icosphere(2)
     for kw, msg in (({"trace_cost": "x"}, "trace_cost: expected a number"),
                     ({"max_degradation": "2"}, "max_degradation: expected a number"),
-                    ({"rays_per_frame": True}, "rays_per_frame: expected")):
+                    ({"rays_per_frame": True}, "rays_per_frame: expected"),
+                    ({"rays_per_frame": 10**400}, "rays_per_frame: expected"),
+                    ({"method": ""}, "method: unknown builder ''"),
+                    ({"method": 0}, "method: unknown builder 0")):
         with pytest.raises(ValueError, match=msg):
             bvhcl.DynamicBVH(mesh, **kw)
     dyn = bvhcl.DynamicBVH(mesh, policy="rebuild", rays_per_frame=0)

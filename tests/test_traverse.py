@@ -169,6 +169,9 @@ def test_zero_direction_misses_and_bad_rays():
     # a Python int beyond int64 is a real number (numpy alone would make it an object)
     far = bvh.intersect(np.zeros((2, 3)), np.ones((2, 3)), tmax=2 ** 70)
     assert (far.prim == bvh.intersect(np.zeros((2, 3)), np.ones((2, 3))).prim).all()
+    # ... but not one beyond float range (an unnamed OverflowError before)
+    with pytest.raises(ValueError, match="tmin: an integer of 401 digits is beyond float"):
+        bvh.intersect(np.zeros((2, 3)), np.ones((2, 3)), tmin=10 ** 400)
     # broadcasting one origin to many directions
     h = bvh.intersect([0, 0, 0], np.eye(3))
     assert (h.prim >= 0).all()

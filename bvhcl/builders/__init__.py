@@ -93,7 +93,7 @@ def methods() -> list[str]:
 
 
 def get_builder(method: str) -> Builder:
-    if method not in BUILDERS:
+    if not isinstance(method, str) or method not in BUILDERS:
         raise ValueError(f"method: unknown builder {method!r}; choose one of {', '.join(BUILDERS)}")
     return BUILDERS[method]
 

@@ -33,7 +33,7 @@ TABLE = {
 
 def candidates(n_prims: int, quality: str = "balanced") -> tuple:
     """The builders method="auto" runs for a scene of n_prims triangles."""
-    if quality not in TABLE:
+    if not isinstance(quality, str) or quality not in TABLE:
         raise ValueError(f"quality: expected one of {', '.join(QUALITIES)}, got {quality!r}")
     for bound, methods in TABLE[quality]:
         if bound is None or n_prims <= bound:
