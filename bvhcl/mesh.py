@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import warnings
 
 import numpy as np
 
@@ -53,9 +54,18 @@ class Mesh:
         try:
             tm = trimesh.load(str(path), force="mesh", process=False)
         except Exception as e:  # trimesh raises many types for broken files
+            # the first failure: a broken binary STL raised a header error, then trimesh's
+            # retry as text a decode error, then that retry's optional module was missing
+            while isinstance(e.__context__, Exception):
+                e = e.__context__
             raise ValueError(f"mesh file {str(path)!r} could not be read "
                              f"({type(e).__name__}: {e})") from None
         if not hasattr(tm, "faces") or len(getattr(tm, "faces", [])) == 0:
+            if path.stat().st_size:
+                # garbage read as OBJ, an STL cut short after its header: an empty mesh,
+                # which bvhcl builds and traces, but most likely not what was meant
+                warnings.warn(f"mesh file {str(path)!r}: no triangles read from "
+                              f"{path.stat().st_size} bytes", UserWarning, stacklevel=2)
             if getattr(tm, "vertices", None) is None or len(tm.vertices) == 0:
                 return cls(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32))
         return cls.from_trimesh(tm)
@@ -169,9 +179,17 @@ def is_real_dtype(dtype) -> bool:
     return np.dtype(dtype).kind in "fiu"
 
 
+def _as_array(name: str, x) -> np.ndarray:
+    try:
+        return np.asarray(x)
+    except ValueError:                       # a ragged nested list
+        raise ValueError(f"{name}: a ragged nested list, not an array of shape "
+                         f"({'V' if name == 'vertices' else 'F'}, 3)") from None
+
+
 def _validate(vertices, faces):
-    v = np.asarray(vertices)
-    f = np.asarray(faces)
+    v = _as_array("vertices", vertices)
+    f = _as_array("faces", faces)
     if not is_real_dtype(v.dtype):
         raise ValueError(f"vertices: expected a float array, got dtype {v.dtype}")
     # empty: [], (0,) or (0, k); (3, 0) is three vertices without coordinates

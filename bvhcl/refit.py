@@ -36,6 +36,13 @@ SMALL_LEVEL = 4096     # levels up to this many nodes are batched into runs
 WALK_ABOVE = 1 / 64    # a partial refit of more of the faces runs the full walk
 
 
+def _vertex_use(mesh: Mesh):
+    """(face corners per vertex, whether a face uses it): the checks of a frame's vertices
+    read the second, _check_unlisted_unmoved the first."""
+    valence = np.bincount(mesh.faces.ravel(), minlength=len(mesh.vertices))
+    return valence, valence > 0
+
+
 class _RefitState:
     """What a refit needs beyond the tree itself; built once per tree (topology)."""
 
@@ -65,9 +72,7 @@ class _RefitState:
         self.slot_of_face[bvh.prim_ids.astype(np.int64)] = np.arange(F)
         by_first = self.leaves.astype(np.int64)
         self.leaf_of_slot = np.repeat(by_first, count[by_first])
-        used = np.zeros(len(bvh.mesh.vertices), bool)
-        used[bvh.mesh.faces.ravel()] = True
-        self.used = used
+        self.valence, self.used = _vertex_use(bvh.mesh)
         self.faces = bvh.mesh.faces
         self._dev = None
         self.last_seconds = {}
@@ -205,6 +210,28 @@ def _aligned_empty(shape, align=4096):
     return raw[off:off + nbytes].view(np.float32).reshape(shape)
 
 
+def _check_unlisted_unmoved(st, mesh: Mesh, v32: np.ndarray, listed) -> None:
+    """ValueError unless every face with a moved vertex is among `listed` (unique face
+    indices): a partial refit recomputes only those, and an unlisted face that moved
+    left a tree whose boxes miss its triangles (validate failed, rays missed). One pass
+    over the vertices; the moved vertices' corners (st.valence) against those of the
+    listed faces: no pass over every face unless one is missing."""
+    # the moved vertices, usually few: ~1 ms for 655k vertices (a mask by any(axis=1)
+    # and a dot with the valence took ~9)
+    moved = np.unique(np.flatnonzero(v32 != mesh.vertices) // 3)
+    if int(st.valence[moved].sum()) == int(np.isin(mesh.faces[listed], moved).sum()):
+        return
+    mask = np.zeros(len(v32), bool)
+    mask[moved] = True
+    unlisted = mask[mesh.faces].any(axis=1)
+    unlisted[listed] = False
+    bad = np.flatnonzero(unlisted)
+    raise ValueError(f"changed: {len(bad)} faces moved but are not listed (a partial refit "
+                     f"recomputes only the listed ones); first is face {int(bad[0])}: list "
+                     "every face with a moved vertex (bvhcl.refit.changed_faces) or pass "
+                     "changed=None")
+
+
 def check_changed(changed, n_faces: int) -> np.ndarray:
     """Face indices from a list of indices or a bool mask over faces (ValueError else)."""
     c = np.asarray(changed)
@@ -254,7 +281,8 @@ def refit(bvh, vertices, changed=None):
 
     changed: None (refit everything), or the faces whose vertices moved (indices or a
     bool mask over faces): only the leaves holding them and their ancestors are
-    recomputed; faces not listed must keep their positions. An empty `changed` returns
+    recomputed; a face not listed whose vertex moved is a ValueError (one pass over the
+    vertices: ~1.5 ms for 655k, on a ~4.5 ms refit of 1,800 faces). An empty `changed` returns
     at once and leaves the BVH as it is (vertices' shape checked, its values not read);
     so does a frame whose vertices equal the current ones (one comparison pass, no
     kernels). Bad input raises ValueError before anything is touched. Returns the BVH;
@@ -272,6 +300,10 @@ def refit(bvh, vertices, changed=None):
     v32 = check_vertices(mesh, vertices, st.used)
     if faces_changed is None and _same_positions(v32, mesh.vertices):
         return bvh                                  # identical frame: one compare, no kernels
+    partial = faces_changed is not None and len(faces_changed) <= WALK_ABOVE * F
+    if partial:
+        faces_changed = np.unique(faces_changed)
+        _check_unlisted_unmoved(st, mesh, v32, faces_changed)
     bvh.sah_at_build                                # pin the build-time SAH before boxes move
     t0 = time.perf_counter()
     dev, bufs = bvh._device_buffers()
@@ -281,7 +313,7 @@ def refit(bvh, vertices, changed=None):
     faces_buf, leaves_buf = st.device_lists(dev)
     vbuf = dev.read_only(v32)      # CPU: read in place, no 8 MB copy a frame
     timer = Timer()
-    if faces_changed is None or len(faces_changed) > WALK_ABOVE * F:
+    if not partial:
         # all of it, or so many faces that their ancestors are a good part of the tree:
         # the one-launch walk (same bytes as the level path; faces not listed keep their
         # positions) beats listing the ancestors on the host
@@ -357,9 +389,7 @@ class _WideRefitState:
         starts = child[rows, cols]
         by = np.argsort(starts, kind="stable")
         self.owner_of_slot = np.repeat(rows[by], count[rows[by], cols[by]])
-        used = np.zeros(len(wide.mesh.vertices), bool)
-        used[wide.mesh.faces.ravel()] = True
-        self.used = used
+        self.valence, self.used = _vertex_use(wide.mesh)
         self.faces = wide.mesh.faces
         self._dev = None
         self.last_seconds = {}
@@ -408,6 +438,9 @@ def refit_wide(wide, vertices, changed=None):
         st = _WideRefitState(wide)
         wide._refit_state = st
     v32 = check_vertices(mesh, vertices, st.used)
+    if faces_changed is not None:
+        faces_changed = np.unique(faces_changed)
+        _check_unlisted_unmoved(st, mesh, v32, faces_changed)
     t0 = time.perf_counter()
     dev, bufs = wide._device_buffers()
     tris_buf = _own_tris(wide, st, dev, bufs)

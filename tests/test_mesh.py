@@ -34,6 +34,27 @@ def test_load_file(tmp_path):
     assert bvh.mesh.n_faces == 2
 
 
+def test_broken_and_empty_files(tmp_path):
+    """A truncated binary STL names the header's length, not the optional module that
+    trimesh's retry as text lacks; a file that reads as no triangles warns (garbage read
+    as OBJ is an empty mesh); an empty file is an empty mesh, quietly."""
+    import warnings
+    import trimesh
+    stl = tmp_path / "cut.stl"
+    data = trimesh.Trimesh(V, F, process=False).export(file_type="stl")
+    stl.write_bytes(data[:len(data) // 2 + 7])
+    with pytest.raises(ValueError, match="cut.stl' could not be read .*incorrect length"):
+        bvhcl.Mesh.load(stl)
+    junk = tmp_path / "junk.obj"
+    junk.write_bytes(b"@@ garbage !!\n")
+    with pytest.warns(UserWarning, match="junk.obj': no triangles read from 14 bytes"):
+        assert bvhcl.Mesh.load(junk).n_faces == 0
+    (tmp_path / "empty.obj").write_text("")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert bvhcl.Mesh.load(tmp_path / "empty.obj").n_faces == 0
+
+
 def test_load_real_scene_flattened():
     path = real_mesh_path("cornell_box")
     if path is None:
@@ -122,6 +143,12 @@ def test_shapes_with_no_columns_are_refused():
     with pytest.raises(ValueError, match=r"vertices: expected shape \(V, 3\), got \(3, 0\)"):
         bvhcl.Mesh(np.zeros((3, 0)), np.zeros((0, 3), np.int64))
     assert bvhcl.Mesh([], []).n_faces == 0                 # empty inputs stay empty meshes
+    # ragged lists name their argument (numpy's "setting an array element with a
+    # sequence" named neither)
+    with pytest.raises(ValueError, match=r"vertices: a ragged nested list"):
+        bvhcl.Mesh([[0, 0, 0], [1, 0]], [[0, 1, 1]])
+    with pytest.raises(ValueError, match=r"faces: a ragged nested list"):
+        bvhcl.Mesh(np.eye(3), [[0, 1, 2], [0, 1]])
 
 
 def test_float_face_indices_out_of_range_are_named():

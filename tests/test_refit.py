@@ -133,6 +133,32 @@ def test_partial_refit_equals_full(method, path, monkeypatch):
     assert snapshot(by_index.refit(v2, changed=f2))[0] == snapshot(full.refit(v2))[0]
 
 
+@pytest.mark.parametrize("width", [0, 4, 8])
+def test_partial_refit_refuses_a_moved_face_it_was_not_told_of(width):
+    """changed= that misses a face whose vertex moved is refused before anything is
+    touched: the partial refit recomputes only the listed faces' leaves, and the tree
+    (whose mesh takes every new vertex) had boxes missing its triangles (reviewer's
+    repro: validate failed, 16 of 3000 rays missed). Listing more than moved, or a face
+    twice, is fine."""
+    mesh = scenes.icosphere(3)
+    bvh = bvhcl.build(mesh, method="binned_sah")
+    tree = bvh.collapse(width) if width else bvh
+    v = mesh.vertices.copy()
+    v[np.unique(mesh.faces[:10])] += 0.3
+    moved = changed_faces(mesh, v)
+    assert len(moved) > 10
+    before = snapshot(tree)
+    with pytest.raises(ValueError, match=rf"changed: {len(moved) - 10} faces moved but are "
+                                         r"not listed .*first is face \d+"):
+        tree.refit(v, changed=np.arange(10))
+    after = snapshot(tree)
+    assert after[0] == before[0] and after[1] == before[1] and after[2] is before[2]
+    extra = np.concatenate([moved, moved[:5], np.arange(200, 260)])
+    tree.refit(v, changed=extra).validate()
+    if not width:                     # the level path writes a full refit's nodes
+        assert snapshot(tree)[0] == snapshot(bvhcl.build(mesh, method="binned_sah").refit(v))[0]
+
+
 def test_empty_changed_touches_nothing():
     mesh = scenes.icosphere(2)
     bvh = bvhcl.build(mesh, method=METHODS[0])
