@@ -22,6 +22,27 @@ class CostModel:
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: expected a positive finite number, got {v!r}")
             object.__setattr__(self, name, v)
+        ratio = self.traversal_cost / self.intersection_cost
+        if not RATIO_MIN <= ratio <= 1.0 / RATIO_MIN:
+            raise ValueError(f"traversal_cost / intersection_cost: expected from {RATIO_MIN:g} "
+                             f"to {1.0 / RATIO_MIN:g}, got {ratio:g}")
+
+    @property
+    def device_costs(self) -> tuple:
+        """(C_trav, C_isect) for the kernels, divided by the larger of the two: every SAH
+        decision depends on their ratio alone, and in float32 costs of ~1e14 times the
+        (scaled) areas overflowed, so scaled-up costs built worse trees (icosphere(3):
+        845 nodes, SAH 28.25 at 1; 455 nodes, 33.15 at 1e16 each). Device sums of costs
+        are multiplied back by `device_scale`."""
+        m = self.device_scale
+        return float(self.traversal_cost / m), float(self.intersection_cost / m)
+
+    @property
+    def device_scale(self) -> float:
+        return max(self.traversal_cost, self.intersection_cost)
+
+
+RATIO_MIN = 1e-6        # C_trav / C_isect from 1e-6 to 1e6: the smaller cost stays a normal float32
 
 
 def integer_in(name: str, v, lo: int, hi: int, lo_from: str = "") -> int:
@@ -80,9 +101,9 @@ def sah_cost_device(dev, nodes_buf, n_nodes: int, cost: CostModel) -> float:
     n_chunks = (n_nodes + SAH_CHUNK - 1) // SAH_CHUNK
     partials = dev.empty(4 * (n_chunks + 1))
     dev.run(dev.kernels("cost.cl")["sah_partials"], n_chunks, nodes_buf, n_nodes,
-            float(cost.traversal_cost), float(cost.intersection_cost), partials)
+            *cost.device_costs, partials)
     p = dev.read(partials, np.float32, n_chunks + 1).astype(np.float64)
-    total, root_area = p[:-1].sum(), p[-1]
+    total, root_area = p[:-1].sum() * cost.device_scale, p[-1]
     if root_area > 0 and np.isfinite(total / root_area):
         return float(total / root_area)
     from .finalize import NODE_DTYPE       # zero-area root: sah_cost's leaf-count rule

@@ -92,8 +92,8 @@ def collapse(bvh, width: int = 8, method: str = "sah", device=None) -> "WideBVH"
     choice = dev.empty(n * W if dp else 16)
     kint = dev.empty(n if dp else 16)
     dev.run(ks["bin_bottom_up"], n, nb, n, parent, visits, prim_first, prim_count, cost_t,
-            choice, kint, float(scale), float(inv_root), float(bvh.cost.traversal_cost),
-            float(bvh.cost.intersection_cost), bvh.policy.max_leaf_size, timer=timer, stage=st)
+            choice, kint, float(scale), float(inv_root), *bvh.cost.device_costs,
+            bvh.policy.max_leaf_size, timer=timer, stage=st)
 
     # top-down, one level of wide nodes at a time; at most one wide node per binary
     # inner node (plus the root when it is a binary leaf)

@@ -173,6 +173,27 @@ def test_unknown_method_and_option():
         bvhcl.build(mesh, "auto", quality=["high"])
 
 
+@pytest.mark.parametrize("method", METHODS)
+def test_scaled_costs_build_the_same_tree(method):
+    """Every SAH decision depends on C_trav / C_isect alone: costs scaled together give
+    the same tree, binary and wide, and an SAH scaled with them (the kernels' float32
+    costs times scaled areas overflowed from ~1e14: 455 nodes instead of 845 on
+    icosphere(3)). The ratio is bounded so the smaller cost stays a normal float32."""
+    from bvhcl.cost import sah_cost_device
+    mesh = scenes.icosphere(3)
+    ref = bvhcl.build(mesh, method=method, traversal_cost=1.5, intersection_cost=1.0)
+    for k in (1e-30, 1e16, 1e30):
+        got = bvhcl.build(mesh, method=method, traversal_cost=1.5 * k, intersection_cost=k)
+        assert got.nodes.tobytes() == ref.nodes.tobytes(), k
+        assert got.stats()["sah"] == pytest.approx(k * ref.stats()["sah"], rel=1e-9)
+        assert got.collapse(8).nodes.tobytes() == ref.collapse(8).nodes.tobytes(), k
+        dev, bufs = got._device_buffers()
+        assert sah_cost_device(dev, bufs[0], got.n_nodes, got.cost) == pytest.approx(
+            got.stats()["sah"], rel=1e-5)
+    with pytest.raises(ValueError, match=r"traversal_cost / intersection_cost: expected from"):
+        bvhcl.build(mesh, method=method, traversal_cost=1e-300)
+
+
 def test_an_empty_mesh_has_timings():
     """A mesh without faces builds no tree and launches nothing, but reports timings as a
     one-leaf build does (the CLI's demo read timings["wall"] and crashed on it)."""

@@ -278,7 +278,8 @@ def test_pass_on_random_trees(device, policy, costs):
         if n <= 300:
             node_lo, node_hi = np.zeros((n_raw, 3)), np.zeros((n_raw, 3))
             node_lo[n - 1:], node_hi[n - 1:] = lo, hi       # raw leaf n - 1 + k: box k
-            model = _Model(raw, node_lo, node_hi, *costs, *policy)
+            # the kernels' costs: divided by the larger (CostModel.device_costs)
+            model = _Model(raw, node_lo, node_hi, *CostModel(*costs).device_costs, *policy)
             want = model.run()
         for rounds in (1, 2):
             treelet.restructure(device, raw_buf, n_raw, n - 1, n_raw, bu, rule, 1, Timer())

@@ -57,7 +57,7 @@ class BottomUp:
 def collapse_rule(policy, cost, sah_collapse: bool, area_scale: float) -> tuple:
     """kernels/bottom_up.h CollapseRule's fields, as kernel arguments (area_scale:
     the Geometry's, see bvhcl.geometry.area_scale)."""
-    return (float(cost.traversal_cost), float(cost.intersection_cost), policy.leaf_size,
+    return (*cost.device_costs, policy.leaf_size,
             policy.max_leaf_size, bool(sah_collapse), float(area_scale))
 
 

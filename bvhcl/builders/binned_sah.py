@@ -87,7 +87,7 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
     if n >= MAX_PRIMS:
         raise ValueError(f"mesh: binned_sah supports fewer than {MAX_PRIMS} triangles, got {n}")
     ks = dev.kernels("binned_sah.cl", BINS=bins, EXACT_MAX=EXACT_MAX, EXACT_BUDGET=EXACT_BUDGET)
-    ct, ci = float(cost.traversal_cost), float(cost.intersection_cost)
+    ct, ci = cost.device_costs
     small_max = max(_small_max(n), policy.max_leaf_size + 1)
 
     # primitive records (box, id in lo.w; centroid = box centre), ping-pong buffers

@@ -93,7 +93,7 @@ def build_ploc(geom, policy, cost, timer, radius=16, morton_bits=30, treelet_rou
     bu = BottomUp(dev, 2 * n - 1)
     rule = collapse_rule(policy, cost, True, geom.area_scale)
     dev.run(ks["ploc_init"], n, geom.boxes, order, n, raw, node[0], box[0], meta[0], state[0],
-            bu.box, bu.meta, float(cost.intersection_cost), float(geom.area_scale), timer=timer,
+            bu.box, bu.meta, cost.device_costs[1], float(geom.area_scale), timer=timer,
             stage="ploc")
     m, force = n, False
     while m > TAIL:

@@ -32,7 +32,7 @@ def build_sweep_sah(geom, policy, cost, timer):
                 float(geom.area_scale), local=16, timer=timer, stage="sweep")
         dev.run(ks["sweep_choose"], nf, nf, level.f_begin, level.f_end, level.order, n,
                 geom.centroids, best_cost, best_pos, node_area, policy.leaf_size,
-                policy.max_leaf_size, float(cost.traversal_cost), float(cost.intersection_cost),
+                policy.max_leaf_size, *cost.device_costs,
                 depth[0] >= DEPTH_GUARD, level.split_axis, level.split_pos,
                 timer=timer, stage="split")
         depth[0] += 1
