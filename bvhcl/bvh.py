@@ -543,9 +543,8 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
     if mesh.n_faces <= policy.leaf_size:      # one leaf: no builder, no kernel launch
         bvh = BVH(mesh, single_leaf(mesh), np.arange(mesh.n_faces, dtype=np.uint32), 0, method,
                   opts, cost, policy, timings={"total": 0.0, "wall": 0.0}, device=dev)
-        if bvh.tri_scale != 1.0:
-            lost = np.flatnonzero(too_small_to_hit(mesh, bvh.tri_scale))
-            warn_too_small(len(lost), lost[0] if len(lost) else -1, mesh.n_faces, bvh.tri_scale)
+        lost = np.flatnonzero(too_small_to_hit(mesh, bvh.tri_scale))
+        warn_too_small(len(lost), lost[0] if len(lost) else -1, mesh.n_faces, bvh.tri_scale)
         return bvh
     compile0 = dev.compile_seconds
     timer = Timer()

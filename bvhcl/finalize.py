@@ -18,7 +18,7 @@ import numpy as np
 from .builders import BottomUp, LeafPolicy, RawTree, collapse_rule
 from .cost import CostModel
 from .device import Timer
-from .geometry import Geometry, count_too_small, gather_triangles, scale_triangles, tri_scale
+from .geometry import Geometry, gather_triangles, scale_triangles, tri_scale
 from .prims import exclusive_scan, sort_blocks
 
 NODE_DTYPE = np.dtype([("lo", "<f4", (3,)), ("first", "<u4"), ("hi", "<f4", (3,)), ("count", "<u4")])
@@ -61,11 +61,13 @@ def finalize(geom: Geometry, tree: RawTree, policy: LeafPolicy, cost: CostModel,
     tris = tree.tris if tree.tris is not None else gather_triangles(dev, geom, prims, timer)
     # the nodes are read back only when the host looks at them (bvhcl.synced: 28 MB and
     # ~6.6 ms for icosphere(8), ~7% of an LBVH build, which a build-and-trace never
-    # needs); the root for the triangles' units, and the leaf order, now, in one wait.
-    root, host_prims = dev.read_all((nodes, NODE_DTYPE, 1), (prims, np.uint32, geom.n))
+    # needs); the root for the triangles' units, the leaf order and the gather's count
+    # of faces too small to be hit unscaled, now, in one wait.
+    root, host_prims, lost = dev.read_all((nodes, NODE_DTYPE, 1), (prims, np.uint32, geom.n),
+                                          (geom.lost, np.uint32, 2))
     scale = tri_scale(root["lo"][0], root["hi"][0]) if n_nodes else 1.0
-    scale_triangles(dev, tris, geom.n, scale, timer)
-    lost = count_too_small(dev, tris, geom.n, timer) if scale != 1.0 else (0, -1)
+    lost = scale_triangles(dev, tris, geom.n, scale, timer) if scale != 1.0 else \
+        (int(lost[0]), int(lost[1]))
     if lost[0]:
         lost = (lost[0], int(host_prims[lost[1]]))
     return Finalized(n_nodes, host_prims, nodes, prims, tris, depth, scale, lost)

@@ -45,6 +45,10 @@ class Geometry:
     timer: Timer
     _boxes: object = None
     _parts: dict = None       # "bounds" / "centroid_bounds" -> chunk partials, then the Box
+    # uint[2] on the device, written by gather_triangles: how many of the triangles it
+    # gathered the test cannot hit in their own units (tri_scale 1), and the first one's
+    # leaf position; finalize reads it with the root when no rescale follows
+    lost: object = None
 
     @property
     def n_chunks(self) -> int:
@@ -209,18 +213,27 @@ def too_small_to_hit(mesh: Mesh, s: float) -> np.ndarray:
     on the device (count_too_small, kernels/geometry.cl, the same rule in float)."""
     if mesh.n_faces == 0:
         return np.zeros(0, bool)
-    tri = mesh.triangles().astype(np.float64) * s
+    tri = mesh.triangles().astype(np.float64)
+    # an edge as given (one that vanishes in units of s was lost too), and not a face
+    # the traversal never hits anyway (degenerate: stored as its first corner)
+    edge = (tri[:, 1] != tri[:, 0]).any(axis=1) | (tri[:, 2] != tri[:, 0]).any(axis=1)
+    edge &= ~zero_area(mesh.triangles())
+    tri = (mesh.triangles() * np.float32(s)).astype(np.float64)
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    edge = (e1 != 0).any(axis=1) | (e2 != 0).any(axis=1)
     return edge & (3.0 * np.abs(np.cross(e1, e2)).max(axis=1) < 2.0 ** -126)
 
 
+def lost_counter(dev: Device):
+    """kernels/geometry.cl count_lost's (count, first position) buffer, zero faces yet."""
+    return dev.to_device(np.array([0, 0xFFFFFFFF], np.uint32))
+
+
 def count_too_small(dev: Device, tri8, n: int, timer: Timer) -> tuple[int, int]:
-    """(how many, the first's leaf position) of tri8's triangles too_small_to_hit finds:
-    one launch and an 8-byte read, for scaled scenes only."""
-    out = dev.to_device(np.array([0, 0xFFFFFFFF], np.uint32))
-    dev.run(dev.kernels("geometry.cl")["count_too_small"], n, tri8, n, out, timer=timer,
-            stage="finalize")
+    """(how many, the first's leaf position) of tri8's triangles too_small_to_hit finds
+    in tri8's units: one launch and an 8-byte read (a refitted tree's triangles)."""
+    out = lost_counter(dev)
+    dev.run(dev.kernels("geometry.cl")["count_too_small"], (n + 7) // 8, tri8, n, out,
+            timer=timer, stage="finalize")
     count, first = dev.read(out, np.uint32, 2)
     return int(count), int(first)
 
@@ -236,40 +249,46 @@ def mesh_tri_scale(mesh: Mesh) -> float:
 
 def warn_lost_faces(mesh: Mesh, s: float, stacklevel: int):
     """warn_too_small for the mesh's faces in units of s, counted on the host (loads)."""
-    if s != 1.0:
-        lost = np.flatnonzero(too_small_to_hit(mesh, s))
-        warn_too_small(len(lost), lost[0] if len(lost) else -1, mesh.n_faces, s, stacklevel + 1)
+    lost = np.flatnonzero(too_small_to_hit(mesh, s))
+    warn_too_small(len(lost), lost[0] if len(lost) else -1, mesh.n_faces, s, stacklevel + 1)
 
 
 def warn_too_small(count: int, first_face: int, n_faces: int, s: float, stacklevel: int = 3):
     """RuntimeWarning for `count` faces too small to be hit in units of s (first_face:
     the first of them), raised from bvh.build (by default) for its caller."""
     if count:
+        units = ("in the mesh's units" if s == 1.0 else
+                 f"in units of {s:g} (tri_scale, set by the largest coordinate so that far "
+                 "hits do not overflow)")
         warnings.warn(f"mesh: {count} of {n_faces} faces are too small to be hit at this "
                       f"scene's size (first: face {first_face}): the float32 triangle test "
-                      f"runs in units of {s:g} (tri_scale, set by the largest coordinate so "
-                      f"that far hits do not overflow), where their determinant underflows",
+                      f"runs {units}, where their determinant underflows",
                       RuntimeWarning, stacklevel=stacklevel)
 
 
-def scale_triangles(dev: Device, tri8, n: int, s: float, timer: Timer):
-    """tri8 (n triangles) times s, in place."""
-    if s != 1.0:
-        ks = dev.kernels("geometry.cl")
-        rows = tri8_bytes(n) // 32
-        dev.run(ks["scale_rows"], rows, tri8, rows, float(s), timer=timer, stage="finalize")
+def scale_triangles(dev: Device, tri8, n: int, s: float, timer: Timer) -> tuple[int, int]:
+    """tri8 (n triangles) times s (!= 1), in place; returns count_too_small's pair for
+    the new units, counted in the same pass with each face's edges judged as given (an
+    edge that vanished in the new units was lost too)."""
+    out = lost_counter(dev)
+    dev.run(dev.kernels("geometry.cl")["scale_triangles"], (n + 7) // 8, tri8, n, float(s),
+            out, timer=timer, stage="finalize")
+    count, first = dev.read(out, np.uint32, 2)
+    return int(count), int(first)
 
 
 def gather_triangles(dev: Device, geom: Geometry, prim_order, timer: Timer, boxes=None,
                      stage: str = "finalize"):
     """Leaf-ordered triangles in the device layout (tri_blocks), gathered on the device;
     with boxes (a Box[n] buffer), also the faces' boxes in prim_order order, in the same
-    pass (kernels/geometry.cl gather_triangles)."""
+    pass (kernels/geometry.cl gather_triangles), which also counts into geom.lost the
+    faces the test cannot hit unscaled."""
     tri8 = dev.empty(tri8_bytes(geom.n))
     ks = dev.kernels("geometry.cl")
+    geom.lost = lost_counter(dev)          # faces the test cannot hit at tri_scale 1
     dev.run(ks["gather_triangles"], (geom.n + 7) // 8, geom.vertices, geom.faces, prim_order,
-            geom.n, tri8, boxes is not None, boxes, local=stream_local(dev), timer=timer,
-            stage=stage)
+            geom.n, tri8, boxes is not None, boxes, geom.lost, local=stream_local(dev),
+            timer=timer, stage=stage)
     return tri8
 
 

@@ -86,7 +86,10 @@ class DeviceSyncedNodes:
         self._units_checked = True
         scale = self._root_tri_scale(self._root_node())
         if scale == self.tri_scale:
-            if scale != 1.0:       # faces the refit shrank below what the test can hit
+            # faces the refit shrank below what the test can hit; only in scaled units,
+            # where detail beside a far triangle is at stake: the pass costs ~2.7 ms on
+            # icosphere(8), a fifth of its refit (builds count unscaled ones for free)
+            if scale != 1.0:
                 count, first = count_too_small(dev, self._buffers[1], len(self.prim_ids), None)
                 warn_too_small(count, int(self.prim_ids[first]) if count else -1,
                                len(self.prim_ids), scale, stacklevel=6)

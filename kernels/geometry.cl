@@ -85,9 +85,40 @@ kernel void gather_boxes(global const Box *boxes, global const uint *prim_order,
  * write_boxes, also the faces' boxes in that order (of the corners as given), from the
  * corners it has read anyway: LBVH's walk reads them, and gather_boxes plus a separate
  * gather_triangles took ~2.6 ms more on icosphere(8) (interleaved). */
+/* Counts into lost[0] the faces of a tri8 block (rows r, block b of n faces, corners as
+ * traced: degenerate.h's traced_corners) that the test can never hit in units of s
+ * (the corners times s, a power of two), lost[1] = the first one's position: faces with
+ * an edge whose determinant is at most sqrt(3) |e1 x e2| <= 3 x the largest cross
+ * component, here below FLT_MIN as float computes it. The edge is judged before scaling:
+ * one that vanishes in the scaled units was lost too. In float8 over the block's lanes
+ * (a scalar test per face cost LBVH's gather ~10 ms on icosphere(8)). */
+inline void count_rows_lost(const float8 *r, uint b, uint n, float s, global uint *lost)
+{
+    float8 ax = r[0], ay = r[1], az = r[2], bx = r[3], by = r[4], bz = r[5];
+    float8 cx = r[6], cy = r[7], cz = r[8];
+    float8 ux = bx * s - ax * s, uy = by * s - ay * s, uz = bz * s - az * s;
+    float8 vx = cx * s - ax * s, vy = cy * s - ay * s, vz = cz * s - az * s;
+    float8 nx = uy * vz - uz * vy, ny = uz * vx - ux * vz, nz = ux * vy - uy * vx;
+    nx = nx < 0.0f ? -nx : nx; ny = ny < 0.0f ? -ny : ny; nz = nz < 0.0f ? -nz : nz;
+    int8 found = 3.0f * OP_MAX(nx, OP_MAX(ny, nz)) < (float8)(FLT_MIN);
+    int4 f4 = found.lo | found.hi;
+    int2 f2 = f4.lo | f4.hi;
+    if (!(f2.x | f2.y)) return;                 /* the usual block: nothing near the limit */
+    int8 k = (int8)((int)(8 * b)) + (int8)(0, 1, 2, 3, 4, 5, 6, 7);
+    found &= (k < (int8)((int)n)) &
+             ((ax != bx) | (ay != by) | (az != bz) | (ax != cx) | (ay != cy) | (az != cz));
+    int lanes[8];
+    vstore8(found, 0, lanes);
+    for (uint j = 0; j < 8; ++j) {
+        if (!lanes[j]) continue;
+        atomic_inc(lost);
+        atomic_min(lost + 1, 8 * b + j);
+    }
+}
+
 kernel void gather_triangles(global const float *vertices, global const uint *faces,
                              global const uint *prim_order, uint n, global float8 *tri8,
-                             uint write_boxes, global Box *boxes)
+                             uint write_boxes, global Box *boxes, global uint *lost)
 {
     uint b = get_global_id(0);
     if (b >= (n + 7) / 8) {
@@ -125,7 +156,11 @@ kernel void gather_triangles(global const float *vertices, global const uint *fa
     STREAM_STORE(TRI8_ROW(B, y), q + 4); STREAM_STORE(TRI8_ROW(B, z), q + 5);
     STREAM_STORE(TRI8_ROW(C, x), q + 6); STREAM_STORE(TRI8_ROW(C, y), q + 7);
     STREAM_STORE(TRI8_ROW(C, z), q + 8);
+    float8 r[TRI8_ROWS] = {TRI8_ROW(A, x), TRI8_ROW(A, y), TRI8_ROW(A, z), TRI8_ROW(B, x),
+                           TRI8_ROW(B, y), TRI8_ROW(B, z), TRI8_ROW(C, x), TRI8_ROW(C, y),
+                           TRI8_ROW(C, z)};
 #undef TRI8_ROW
+    count_rows_lost(r, b, n, 1.0f, lost);
     STREAM_FENCE();
 }
 
@@ -268,31 +303,28 @@ kernel void morton_codes(global const float4 *centroids, uint n, float4 lo, floa
     }
 }
 
-/* Rows of tri8 times s (a power of two: bvhcl.geometry.tri_scale), in place. */
-kernel void scale_rows(global float8 *rows, uint n, float s)
+/* tri8's n triangles times s (a power of two: bvhcl.geometry.tri_scale), in place, one
+ * work-item per block of 8, counting into lost the faces the test cannot hit in the
+ * new units (their edges judged as given). */
+kernel void scale_triangles(global float8 *tri8, uint n, float s, global uint *lost)
 {
-    uint i = get_global_id(0);
-    if (i < n) rows[i] *= s;
+    uint b = get_global_id(0);
+    if (b >= (n + 7) / 8) return;
+    global float8 *q = tri8 + (size_t)b * TRI8_ROWS;
+    float8 r[TRI8_ROWS];
+    for (uint k = 0; k < TRI8_ROWS; ++k) r[k] = q[k];
+    count_rows_lost(r, b, n, s, lost);
+    for (uint k = 0; k < TRI8_ROWS; ++k) q[k] = r[k] * s;
 }
 
-/* Triangles of tri8 (in its units, after scale_rows) that the watertight test can never
- * hit although they have an edge: its determinant is at most sqrt(3) |e1 x e2| <= 3 x
- * the largest cross component, here below FLT_MIN as float computes it (tiny detail
- * in a scaled scene). out[0] += how many, out[1] = min(out[1], the first's position). */
-kernel void count_too_small(global const float *tri8, uint n, global uint *out)
+/* The same count over tri8 as it is (a refitted tree's triangles, in its units), one
+ * work-item per block of 8 (one per triangle, reading 9 scattered floats each, took
+ * ~11 ms on icosphere(8)). */
+kernel void count_too_small(global const float8 *tri8, uint n, global uint *lost)
 {
-    uint k = get_global_id(0);
-    if (k >= n) return;
-    float c[9];
-    for (uint j = 0; j < 9; ++j) c[j] = tri8[tri8_at(k, j / 3, (int)(j % 3))];
-    float ux = c[3] - c[0], uy = c[4] - c[1], uz = c[5] - c[2];
-    float vx = c[6] - c[0], vy = c[7] - c[1], vz = c[8] - c[2];
-    float nx = uy * vz - uz * vy, ny = uz * vx - ux * vz, nz = ux * vy - uy * vx;
-    nx = nx < 0.0f ? -nx : nx; ny = ny < 0.0f ? -ny : ny; nz = nz < 0.0f ? -nz : nz;
-    float big = OP_MAX(nx, OP_MAX(ny, nz));
-    bool edge = ux != 0.0f || uy != 0.0f || uz != 0.0f || vx != 0.0f || vy != 0.0f || vz != 0.0f;
-    if (edge && 3.0f * big < FLT_MIN) {
-        atomic_inc(out);
-        atomic_min(out + 1, k);
-    }
+    uint b = get_global_id(0);
+    if (b >= (n + 7) / 8) return;
+    float8 r[TRI8_ROWS];
+    for (uint k = 0; k < TRI8_ROWS; ++k) r[k] = tri8[(size_t)b * TRI8_ROWS + k];
+    count_rows_lost(r, b, n, 1.0f, lost);
 }

@@ -207,7 +207,14 @@ def test_subnormal_determinant_is_a_miss_in_every_layout(size):
     s = np.float32(size)
     v = np.array([[-s, -s, 1], [s, -s, 1], [0, s, 1]], np.float32)
     mesh = bvhcl.Mesh(v, np.array([[0, 1, 2]]))
-    bvh = bvhcl.build(mesh, method="binned_sah")
+    import warnings
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        bvh = bvhcl.build(mesh, method="binned_sah")
+    # a build says so where 3 x the largest cross component (4 s^2) is below FLT_MIN,
+    # in unscaled scenes too (until stop 25 only scaled ones were checked)
+    said = [w for w in caught if "too small to be hit" in str(w.message)]
+    assert len(said) == (4 * float(s) ** 2 * 3 < 2.0 ** -126), caught
     o, d = np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32)
     want = EmbreeReference(mesh).intersect(o, d)
     for tree in (bvh, bvh.collapse(4), bvh.collapse(8)):
@@ -351,6 +358,31 @@ def test_detail_lost_to_a_far_triangle_is_warned(far, lost):
         assert first < sph.n_faces
     else:
         assert msgs == [] and hits > 1000
+
+
+@pytest.mark.parametrize("far, radius", [(1.0, 1e-20), (1e10, 1e-20), (1e30, 1e-30)])
+def test_tiny_detail_lost_unscaled_or_to_underflow_is_warned(far, radius):
+    """A numerical review's cases: a sphere of radius 1e-20 at the origin beside a unit
+    triangle (tri_scale 1, which was never checked: 15 of 1000 rays from the centre hit,
+    against 1000 in float64, without a word), the same beside a triangle 1e10 away, and
+    a 1e-30 sphere beside one at 1e30, whose edges vanish in the scaled units (the check
+    judged edges after scaling and took those faces for degenerate ones)."""
+    import warnings
+    sph = scenes.icosphere(2)
+    big = np.array([[far, 0, 0], [far, far, 0], [far, 0, far]])
+    V = np.vstack([sph.vertices.astype(np.float64) * radius, big])
+    F = np.vstack([sph.faces, [[len(sph.vertices), len(sph.vertices) + 1, len(sph.vertices) + 2]]])
+    mesh = bvhcl.Mesh(V, F)
+    for method in ("lbvh", "binned_sah"):          # gathered in the builder / in finalize
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            bvh = bvhcl.build(mesh, method=method)
+        msgs = _lost_warnings(caught)
+        assert len(msgs) == 1 and f"{sph.n_faces} of {mesh.n_faces} faces" in msgs[0], msgs
+        o = np.zeros((200, 3), np.float32)
+        d = np.random.default_rng(0).normal(size=(200, 3)).astype(np.float32)
+        prim = bvh.intersect(o, d).prim
+        assert not ((prim >= 0) & (prim < sph.n_faces)).any()     # indeed lost
 
 
 def _sphere_beside(far):
