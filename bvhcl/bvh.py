@@ -242,17 +242,25 @@ def load(path, device=None):
     check_arrays(path, data, NODE_DTYPE)
     return checked_load(path, lambda: BVH(
         Mesh(data["vertices"], data["faces"]), data["nodes"], data["prim_ids"],
-        meta_int(meta, "depth"), meta["method"], meta.get("options", {}), *cost_and_policy(meta),
+        meta_int(meta, "depth"), meta["method"], meta_options(meta), *cost_and_policy(meta),
         device=get_device(device) if device is not None else None), node_depths, "")
 
 
 # --- file checks shared with wide.load_wide ---------------------------------------------
 def read_npz(path: pathlib.Path) -> dict:
     try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+        if magic != b"PK\x03\x04":          # np.load would read a .npy or try unpickling
+            raise ValueError(f"{path}: not a bvhcl .npz file (not a zip archive)")
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise ValueError(f"{path}: no such file") from None
+    except ValueError as e:
+        if str(e).startswith(f"{path}:"):
+            raise
+        raise ValueError(f"{path}: not a readable bvhcl .npz file (ValueError: {e})") from None
     except Exception as e:
         raise ValueError(f"{path}: not a readable bvhcl .npz file ({type(e).__name__}: {e})") from None
 
@@ -290,6 +298,14 @@ def cost_and_policy(meta: dict):
     """(CostModel, LeafPolicy) from saved metadata; bad values raise ValueError."""
     return (CostModel(meta["traversal_cost"], meta["intersection_cost"]),
             LeafPolicy(meta_int(meta, "leaf_size"), meta_int(meta, "max_leaf_size")))
+
+
+def meta_options(meta) -> dict:
+    """The builder options of saved metadata: a mapping (ValueError otherwise)."""
+    options = meta.get("options", {})
+    if not isinstance(options, dict):
+        raise ValueError(f"metadata 'options' is {options!r}, expected a mapping")
+    return options
 
 
 def meta_int(meta, key) -> int:

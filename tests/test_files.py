@@ -75,6 +75,13 @@ def test_not_npz(tmp_path):
         p.write_bytes(content)
         with pytest.raises(ValueError):
             bvhcl.load(p)
+    # what is not a zip archive says so (np.load read a .npy as an array, whose error
+    # was about the context manager protocol, and took text for pickled data)
+    np.save(tmp_path / "a.npy", np.zeros(3))
+    (tmp_path / "t.txt").write_text("hello")
+    for name in ("a.npy", "t.txt", "empty.npz", "text.npz"):
+        with pytest.raises(ValueError, match=f"{name}: not a bvhcl .npz file .not a zip"):
+            bvhcl.load(tmp_path / name)
     with pytest.raises(ValueError, match="no such file"):
         bvhcl.load(tmp_path / "missing.npz")
     with pytest.raises(ValueError):
@@ -120,6 +127,8 @@ ALTERATIONS = {
     "no_meta": lambda d: d.pop("meta"),
     "meta_garbage": lambda d: d.update(meta=np.array("{not json")),
     "meta_list": lambda d: d.update(meta=np.array("[1, 2]")),
+    "options_list": _meta(options=[1]),
+    "options_null": _meta(options=None),
     "no_nodes": lambda d: d.pop("nodes"),
     "no_faces": lambda d: d.pop("faces"),
     "nodes_dtype": lambda d: d.update(nodes=d["nodes"].view(np.float32)),

@@ -39,7 +39,7 @@ def test_refuses_other_files(tmp_path):
         bvhcl.load(other)
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"not a zip")
-    with pytest.raises(ValueError, match="not a readable"):
+    with pytest.raises(ValueError, match="not a bvhcl .npz file .not a zip archive"):
         bvhcl.load(junk)
     with pytest.raises(ValueError, match="no such file"):
         bvhcl.load(tmp_path / "missing.npz")
