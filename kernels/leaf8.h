@@ -29,6 +29,25 @@ inline uint mask4_bits(int4 m)
 #define MASK8(m) mask8_bits(m)
 #define MASK4(m) mask4_bits(m)
 #endif
+#define ABS8(x) as_float8(as_uint8(x) & (uint8)(0x7FFFFFFFu))
+
+/* ray.h's t_coarse, lane by lane (the same operations: the same decisions), for the
+ * lanes of ok; most blocks end at the first check */
+inline int8 t_coarse8(int8 ok, float8 za, float8 zb, float8 zc, float8 det, float8 T,
+                      float8 tmin, float8 tmax)
+{
+    float8 zd = OP_MAX(ABS8(za), OP_MAX(ABS8(zb), ABS8(zc))) * det;
+    int8 coarse = ok & (zd > (float8)(T_COARSE) * ABS8(T));
+    if (!MASK8(coarse)) return coarse;
+    float8 e = zd * T_ERROR, lo = tmin * det, hi = tmax * det;
+    int8 near_bound = (ABS8(T - lo) <= e) | (ABS8(T - hi) <= e);
+#ifdef ANY_HIT
+    return coarse & near_bound;
+#else
+    return coarse & (((T >= lo) & (T < hi)) | near_bound);
+#endif
+}
+
 /* set bits of an 8-bit mask (popcount is an out-of-line call on PoCL) */
 inline uint bit_count8(uint b)
 {
@@ -99,10 +118,17 @@ ALWAYS_INLINE bool leaf_hit(global const float8 *tri8, uint first, uint count, c
         float8 det = U + V + W;
         /* |det| >= FLT_MIN, as tri_hit: a subnormal det would give inf (a "hit" at inf) */
         ok &= (det >= (float8)(FLT_MIN)) | (det <= (float8)(-FLT_MIN));
-        float8 T = U * (vsz * Az) + V * (vsz * Bz) + W * (vsz * Cz);
+        float8 za = vsz * Az, zb = vsz * Bz, zc = vsz * Cz;
+        float8 T = U * za + V * zb + W * zc;
         int8 flip = det < zero;
         det = flip ? -det : det;
         T = flip ? -T : T;
+#ifdef HAVE_FP64
+        /* lanes whose float T is too coarse to decide on (ray.h t_coarse): tri_hit
+         * decides them in double, below, as edge lanes */
+        int8 coarse = t_coarse8(ok, za, zb, zc, det, T, (float8)(tmin), (float8)(*best));
+        ok &= ~coarse;
+#endif
         ok &= (T >= (float8)(tmin) * det) & (T < (float8)(*best) * det);   /* NaN T fails */
         *n_tested += (uint)bit_count8(MASK8(in));
         if (MASK8(ok)) {
@@ -126,12 +152,12 @@ ALWAYS_INLINE bool leaf_hit(global const float8 *tri8, uint first, uint count, c
 #endif
         }
 #ifdef HAVE_FP64
-        uint eb = MASK8(edge);
+        uint counted = MASK8(edge), eb = counted | MASK8(coarse);
         for (uint j = 0; eb && j < 8; ++j) {
             if (!(eb & (1u << j))) continue;
             eb &= ~(1u << j);
             float t, u, v;
-            *n_tested += 1;
+            *n_tested += (counted >> j) & 1u;      /* coarse lanes were counted above */
             if (tri_hit((global const float *)tri8, 8 * b + j, r, tmin, *best, &t, &u, &v)) {
                 *best = t; *best_k = (int)(8 * b + j); *bu = u; *bv = v;
                 any = true;

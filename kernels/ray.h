@@ -112,6 +112,34 @@ inline bool box_hit(global const float4 *nodes4, uint node, const Ray *r, float 
     return n <= f;
 }
 
+/* Whether a watertight test's float T (det > 0 after the flip; za, zb, zc the corners'
+ * sheared distances along the ray, sz * Az ...) cannot decide the hit. T is a weighted
+ * sum of those distances, so its rounding error is at most ~max|z| det 2^-24, which
+ * exceeds t itself when a triangle is far larger than its distance (a floor 1e6 wide at
+ * distance 1: 6% of t). Where max|z| det is more than T_COARSE times |T| (an error
+ * beyond ~2^-16 of t), T decides neither a hit it would accept (its float t would
+ * become the best that later triangles are compared with; not for ANY_HIT, where an
+ * accepted hit ends the ray) nor one within E = max|z| det 2^-20 of the range's bounds
+ * (tmin, tmax: the best hit so far). Everywhere else
+ * the float decision stands: on ordinary triangles, and for a shadow ray's own surface
+ * at t ~ 0, clearly below its tmin. By operators, lane by lane as leaf8.h's float8 form
+ * (traverse_packet.cl's too). */
+#define T_COARSE 256.0f
+#define T_ERROR 9.5367431640625e-07f            /* 2^-20 */
+#define ABS_F(x) ((x) < 0.0f ? -(x) : (x))
+inline bool t_coarse(float za, float zb, float zc, float det, float T, float tmin, float tmax)
+{
+    float zd = RAY_MAX(ABS_F(za), RAY_MAX(ABS_F(zb), ABS_F(zc))) * det;
+    if (!(zd > T_COARSE * ABS_F(T))) return false;
+    float e = zd * T_ERROR, lo = tmin * det, hi = tmax * det;
+    bool near_bound = ABS_F(T - lo) <= e || ABS_F(T - hi) <= e;
+#ifdef ANY_HIT
+    return near_bound;             /* no best to keep: an accepted hit ends the ray */
+#else
+    return near_bound || (T >= lo && T < hi);
+#endif
+}
+
 /* Watertight ray/triangle test (Woop, Benthin, Wald 2013) of triangle k of tri8, read
  * by component so the ray's axis permutation costs no branches. Accepts
  * tmin <= t < tmax. */
@@ -147,13 +175,43 @@ ALWAYS_INLINE bool tri_hit(global const float *tri8, uint k, const Ray *r, float
     float sgn = det < 0.0f ? -1.0f : 1.0f;      /* back-facing: flip det, T and u, v */
     det = sgn * det;
     T = sgn * T;
+    float inv_det = 1.0f / det;
+    *u_out = sgn * V * inv_det;   /* Embree: p = (1-u-v) v0 + u v1 + v v2 */
+    *v_out = sgn * W * inv_det;
+#ifdef HAVE_FP64
+    if (t_coarse(r->sz * Az, r->sz * Bz, r->sz * Cz, det, T, tmin, tmax)) {
+        /* T is a weighted sum of the corners' distances along the ray, far larger than
+         * t here: float loses (extent / t) 2^-24 of it, so the range and, through the
+         * best t, the nearest hit are decided in double, from the same sheared corners
+         * (float inputs: their differences and products exact or nearly) */
+        double dz = (double)r->sz;
+        double az = (double)tri8[tri8_at(k, 0, r->kz)] - oz;
+        double bz = (double)tri8[tri8_at(k, 1, r->kz)] - oz;
+        double cz = (double)tri8[tri8_at(k, 2, r->kz)] - oz;
+        double ax = ((double)tri8[tri8_at(k, 0, r->kx)] - ox) - (double)r->sx * az;
+        double ay = ((double)tri8[tri8_at(k, 0, r->ky)] - oy) - (double)r->sy * az;
+        double bx = ((double)tri8[tri8_at(k, 1, r->kx)] - ox) - (double)r->sx * bz;
+        double by = ((double)tri8[tri8_at(k, 1, r->ky)] - oy) - (double)r->sy * bz;
+        double cx = ((double)tri8[tri8_at(k, 2, r->kx)] - ox) - (double)r->sx * cz;
+        double cy = ((double)tri8[tri8_at(k, 2, r->ky)] - oy) - (double)r->sy * cz;
+        double u = cx * by - cy * bx, v = ax * cy - ay * cx, w = bx * ay - by * ax;
+        double dd = u + v + w, tt = (u * az + v * bz + w * cz) * dz;
+        if (dd < 0.0) { dd = -dd; tt = -tt; }
+        if (!(dd > 0.0 && tt >= (double)tmin * dd && tt < (double)tmax * dd)) return false;
+        float t = (float)(tt / dd);
+        /* in range in double; its float rounding stays inside [tmin, tmax) */
+        if (t < tmin) t = tmin;
+        if (t >= tmax)                          /* nextafter(tmax, -inf), by operators */
+            t = as_float(tmax > 0.0f ? as_uint(tmax) - 1u :
+                         (tmax == 0.0f ? 0x80000001u : as_uint(tmax) + 1u));
+        *t_out = t;
+        return t < tmax;
+    }
+#endif
     /* written so that a NaN T (a tiny direction: sz * Az overflows to +-inf on both
      * sides of the origin) fails too */
     if (!(T >= tmin * det && T < tmax * det)) return false;
-    float inv_det = 1.0f / det;
     *t_out = T * inv_det;
-    *u_out = sgn * V * inv_det;   /* Embree: p = (1-u-v) v0 + u v1 + v v2 */
-    *v_out = sgn * W * inv_det;
     return true;
 }
 

@@ -102,7 +102,7 @@ ALWAYS_INLINE void leaf_packet(global const float8 *tri8, uint first, uint count
         float8 block_best = s->best;
         float8 m = (float8)(INFINITY), mu = zero, mv = zero;   /* the block's nearest */
         int8 mk = (int8)(-1);
-        uint edge_bits[8], any_edge = 0;
+        uint edge_bits[8], coarse_bits[8], any_edge = 0;
         mask &= s->live;
         for (uint k = k0; k < k1; ++k) {
             uint l = k & 7u;
@@ -130,10 +130,18 @@ ALWAYS_INLINE void leaf_packet(global const float8 *tri8, uint first, uint count
                              ((U > zero) | (V > zero) | (W > zero)));
             float8 det = U + V + W;
             ok &= (det >= (float8)(FLT_MIN)) | (det <= (float8)(-FLT_MIN));
-            float8 T = U * (pk->sz * Az) + V * (pk->sz * Bz) + W * (pk->sz * Cz);
+            float8 za = pk->sz * Az, zb = pk->sz * Bz, zc = pk->sz * Cz;
+            float8 T = U * za + V * zb + W * zc;
             int8 flip = det < zero;
             det = flip ? -det : det;
             T = flip ? -T : T;
+#ifdef HAVE_FP64
+            /* too coarse a T (ray.h t_coarse): tri_hit decides in double, as on edges */
+            int8 coarse = t_coarse8(ok, za, zb, zc, det, T, s->tmin, block_best);
+            ok &= ~coarse;
+            coarse_bits[k - k0] = MASK8(coarse);
+            any_edge |= coarse_bits[k - k0];
+#endif
             ok &= (T >= s->tmin * det) & (T < block_best * det);          /* NaN T fails */
             if (!MASK8(ok)) continue;
             float8 inv_det = (float8)(1.0f) / det;
@@ -158,13 +166,14 @@ ALWAYS_INLINE void leaf_packet(global const float8 *tri8, uint first, uint count
 #endif
 #ifdef HAVE_FP64
         for (uint k = k0; any_edge && k < k1; ++k) {
-            uint eb = edge_bits[k - k0] & MASK8(mask);
+            uint counted = edge_bits[k - k0];
+            uint eb = (counted | coarse_bits[k - k0]) & MASK8(mask);
             while (eb) {
                 uint j = lowest_bit8(eb);
                 eb &= eb - 1u;
                 Ray r = lane_ray(pk, j, tri_scale);
                 float t, u, v;
-                ((int *)&s->n_tris)[j] += 1;
+                ((int *)&s->n_tris)[j] += (counted >> j) & 1u;   /* coarse: counted above */
                 if (tri_hit((global const float *)tri8, k, &r, ((float *)&s->tmin)[j],
                             ((float *)&s->best)[j], &t, &u, &v)) {
                     ((float *)&s->best)[j] = t; ((int *)&s->best_k)[j] = (int)k;

@@ -297,6 +297,39 @@ def test_ordinary_scenes_keep_unscaled_triangles():
     assert bvhcl.build(bvhcl.Mesh(m.vertices + np.float32(1e7), m.faces)).tri_scale == 1.0
 
 
+def test_a_floor_far_larger_than_its_distance_decides_in_double():
+    """A numerical review's case: a floor +-1e6 wide seen from height 1, a unit triangle
+    0.03 above it on the ray. The watertight test's float T is a sum of the corners'
+    distances along the ray, here 1e6 times t: its t erred by 6%, so the floor (t = 1)
+    hid the triangle (t = 0.97), tmin = 0.95 lost the floor, and a tmax 1% past it lost
+    21% of hits. Such tests now decide in double (ray.h t_coarse), in every layout, for
+    closest and any hit; ordinary triangles keep the float decision."""
+    L = 1e6
+    floor = [[[-L, -L, 0], [L, -L, 0], [L, L, 0]], [[-L, -L, 0], [L, L, 0], [-L, L, 0]]]
+    rng = np.random.default_rng(0)
+    n = 2000
+    o = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), np.ones(n)])
+    d = np.column_stack([rng.uniform(-3, 3, n), rng.uniform(-3, 3, n), np.zeros(n)]) - o
+    d[:, 2] = -1
+    o, d = o.astype(np.float32), d.astype(np.float32)       # the floor at t = 1 exactly
+    z = 0.03                                               # a triangle above it, on ray 0
+    p = o[0, :2].astype(np.float64) + (1 - z) * d[0, :2]
+    small = [[[p[0] - 1, p[1] - 1, z], [p[0] + 1, p[1] - 1, z], [p[0], p[1] + 1, z]]]
+    for tris, want_t0 in ((floor, 1.0), (floor + small, 0.97)):
+        mesh = bvhcl.Mesh.from_triangles(np.array(tris, np.float32))
+        bvh = bvhcl.build(mesh)
+        for tree, kw in [(bvh, {})] + [(bvh.collapse(w), {"packets": p})
+                                      for w in (4, 8) for p in (True, False)]:
+            h = tree.intersect(o[:1], d[:1], **kw)
+            assert h.t[0] == pytest.approx(want_t0, rel=1e-6), (len(tris), tree, kw)
+            if len(tris) == 2:
+                assert (tree.intersect(o, d, tmin=0.95, **kw).prim >= 0).all(), (tree, kw)
+                assert (tree.intersect(o, d, tmax=1.01, **kw).prim >= 0).all(), (tree, kw)
+                assert tree.occluded(o, d, tmax=1.01, **kw).all(), (tree, kw)
+                assert not tree.occluded(o, d, tmax=0.99, **kw).any(), (tree, kw)
+                assert not tree.occluded(o, d, tmin=1.01, **kw).any(), (tree, kw)
+
+
 def test_float64_limits_keep_the_half_open_range():
     # t = 4 exactly; limits a hair above 4 in float64 round to 4 in float32 to nearest,
     # which let tmin = 4 + 1e-9 through and dropped tmax = 4 + 1e-9: rounded up, the
