@@ -85,13 +85,54 @@ kernel void gather_boxes(global const Box *boxes, global const uint *prim_order,
  * write_boxes, also the faces' boxes in that order (of the corners as given), from the
  * corners it has read anyway: LBVH's walk reads them, and gather_boxes plus a separate
  * gather_triangles took ~2.6 ms more on icosphere(8) (interleaved). */
+#ifdef DEGENERATE_FP64
+/* 3 x the largest component of (q - p) x (w - p) below FLT_MIN, in double (the host's
+ * too_small_to_hit rule) */
+inline bool tiny_in_double(float4 p, float4 q, float4 w)
+{
+#pragma OPENCL FP_CONTRACT OFF
+    double ex = (double)q.x - p.x, ey = (double)q.y - p.y, ez = (double)q.z - p.z;
+    double fx = (double)w.x - p.x, fy = (double)w.y - p.y, fz = (double)w.z - p.z;
+    double gx = ey * fz - ez * fy, gy = ez * fx - ex * fz, gz = ex * fy - ey * fx;
+    gx = gx < 0.0 ? -gx : gx; gy = gy < 0.0 ? -gy : gy; gz = gz < 0.0 ? -gz : gz;
+    return 3.0 * (gx > gy ? (gx > gz ? gx : gz) : (gy > gz ? gy : gz)) < (double)FLT_MIN;
+}
+#endif
+
+/* count_rows_lost's confirmation, lane by lane, of the faces its filter flagged (rare;
+ * kept out of the filter, whose blocks would otherwise all pay for the private arrays). */
+__attribute__((noinline)) void confirm_lost(const float8 *r, int8 found, uint b, float s,
+                                            global uint *lost)
+{
+    int lanes[8];
+    float c[TRI8_ROWS][8];
+    vstore8(found, 0, lanes);
+    for (uint row = 0; row < TRI8_ROWS; ++row) vstore8(r[row], 0, c[row]);
+    for (uint j = 0; j < 8; ++j) {
+        if (!lanes[j]) continue;
+        float4 p = (float4)(c[0][j], c[1][j], c[2][j], 0.0f) * s;
+        float4 q = (float4)(c[3][j], c[4][j], c[5][j], 0.0f) * s;
+        float4 w = (float4)(c[6][j], c[7][j], c[8][j], 0.0f) * s;
+#ifdef DEGENERATE_FP64
+        if (!tiny_in_double(p, q, w)) continue;
+#else
+        if (cross_is_zero(p, q, w)) continue;
+#endif
+        atomic_inc(lost);
+        atomic_min(lost + 1, 8 * b + j);
+    }
+}
+
 /* Counts into lost[0] the faces of a tri8 block (rows r, block b of n faces, corners as
  * traced: degenerate.h's traced_corners) that the test can never hit in units of s
  * (the corners times s, a power of two), lost[1] = the first one's position: faces with
  * an edge whose determinant is at most sqrt(3) |e1 x e2| <= 3 x the largest cross
- * component, here below FLT_MIN as float computes it. The edge is judged before scaling:
- * one that vanishes in the scaled units was lost too. In float8 over the block's lanes
- * (a scalar test per face cost LBVH's gather ~10 ms on icosphere(8)). */
+ * component, here below FLT_MIN. The edge is judged before scaling: one that vanishes in
+ * the scaled units was lost too. In float8 over the block's lanes as a filter (a scalar
+ * test per face cost LBVH's gather ~10 ms on icosphere(8)), then each face it flags in
+ * double, the host's rule (geometry.too_small_to_hit): a float cross product of a
+ * sliver can cancel to 0. Without doubles, a face whose float cross is exactly 0 counts
+ * as degenerate, as the host's zero-area test would take it, and is not counted. */
 inline void count_rows_lost(const float8 *r, uint b, uint n, float s, global uint *lost)
 {
     float8 ax = r[0], ay = r[1], az = r[2], bx = r[3], by = r[4], bz = r[5];
@@ -107,15 +148,8 @@ inline void count_rows_lost(const float8 *r, uint b, uint n, float s, global uin
     int8 k = (int8)((int)(8 * b)) + (int8)(0, 1, 2, 3, 4, 5, 6, 7);
     found &= (k < (int8)((int)n)) &
              ((ax != bx) | (ay != by) | (az != bz) | (ax != cx) | (ay != cy) | (az != cz));
-    int lanes[8];
-    vstore8(found, 0, lanes);
-    for (uint j = 0; j < 8; ++j) {
-        if (!lanes[j]) continue;
-        atomic_inc(lost);
-        atomic_min(lost + 1, 8 * b + j);
-    }
+    confirm_lost(r, found, b, s, lost);
 }
-
 kernel void gather_triangles(global const float *vertices, global const uint *faces,
                              global const uint *prim_order, uint n, global float8 *tri8,
                              uint write_boxes, global Box *boxes, global uint *lost)

@@ -34,12 +34,15 @@ inline uint mask4_bits(int4 m)
 /* ray.h's t_coarse, lane by lane (the same operations: the same decisions), for the
  * lanes of ok; most blocks end at the first check */
 inline int8 t_coarse8(int8 ok, float8 za, float8 zb, float8 zc, float8 det, float8 T,
-                      float8 tmin, float8 tmax)
+                      float8 tmin, float8 tmax, float8 Ax, float8 Ay, float8 Bx, float8 By,
+                      float8 Cx, float8 Cy)
 {
-    float8 zd = OP_MAX(ABS8(za), OP_MAX(ABS8(zb), ABS8(zc))) * det;
-    int8 coarse = ok & (zd > (float8)(T_COARSE) * ABS8(T));
+    float8 zm = OP_MAX(ABS8(za), OP_MAX(ABS8(zb), ABS8(zc)));
+    int8 coarse = ok & (zm * det > (float8)(T_COARSE) * ABS8(T));
     if (!MASK8(coarse)) return coarse;
-    float8 e = zd * T_ERROR, lo = tmin * det, hi = tmax * det;
+    float8 pu = ABS8(Cx * By) + ABS8(Cy * Bx) + ABS8(Ax * Cy) + ABS8(Ay * Cx) +
+                ABS8(Bx * Ay) + ABS8(By * Ax);
+    float8 e = zm * pu * T_ERROR, lo = tmin * det, hi = tmax * det;
     int8 near_bound = (ABS8(T - lo) <= e) | (ABS8(T - hi) <= e);
 #ifdef ANY_HIT
     return coarse & near_bound;
@@ -126,7 +129,8 @@ ALWAYS_INLINE bool leaf_hit(global const float8 *tri8, uint first, uint count, c
 #ifdef HAVE_FP64
         /* lanes whose float T is too coarse to decide on (ray.h t_coarse): tri_hit
          * decides them in double, below, as edge lanes */
-        int8 coarse = t_coarse8(ok, za, zb, zc, det, T, (float8)(tmin), (float8)(*best));
+        int8 coarse = t_coarse8(ok, za, zb, zc, det, T, (float8)(tmin), (float8)(*best), Ax, Ay,
+                                Bx, By, Cx, Cy);
         ok &= ~coarse;
 #endif
         ok &= (T >= (float8)(tmin) * det) & (T < (float8)(*best) * det);   /* NaN T fails */

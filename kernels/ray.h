@@ -119,19 +119,24 @@ inline bool box_hit(global const float4 *nodes4, uint node, const Ray *r, float 
  * distance 1: 6% of t). Where max|z| det is more than T_COARSE times |T| (an error
  * beyond ~2^-16 of t), T decides neither a hit it would accept (its float t would
  * become the best that later triangles are compared with; not for ANY_HIT, where an
- * accepted hit ends the ray) nor one within E = max|z| det 2^-20 of the range's bounds
- * (tmin, tmax: the best hit so far). Everywhere else
+ * accepted hit ends the ray) nor one within E = max|z| (the sum of U, V and W's product
+ * magnitudes) 2^-20 of the range's bounds (tmin, tmax: the best hit so far). Everywhere else
  * the float decision stands: on ordinary triangles, and for a shadow ray's own surface
  * at t ~ 0, clearly below its tmin. By operators, lane by lane as leaf8.h's float8 form
  * (traverse_packet.cl's too). */
 #define T_COARSE 256.0f
 #define T_ERROR 9.5367431640625e-07f            /* 2^-20 */
 #define ABS_F(x) ((x) < 0.0f ? -(x) : (x))
-inline bool t_coarse(float za, float zb, float zc, float det, float T, float tmin, float tmax)
+inline bool t_coarse(float za, float zb, float zc, float det, float T, float tmin, float tmax,
+                     float Ax, float Ay, float Bx, float By, float Cx, float Cy)
 {
-    float zd = RAY_MAX(ABS_F(za), RAY_MAX(ABS_F(zb), ABS_F(zc))) * det;
-    if (!(zd > T_COARSE * ABS_F(T))) return false;
-    float e = zd * T_ERROR, lo = tmin * det, hi = tmax * det;
+    float zm = RAY_MAX(ABS_F(za), RAY_MAX(ABS_F(zb), ABS_F(zc)));
+    if (!(zm * det > T_COARSE * ABS_F(T))) return false;
+    /* U, V, W's own rounding scales with their products, not with det: a grazing ray
+     * on a tilted floor has det far below them (a reviewer's: t 133.44 for 135.64) */
+    float pu = ABS_F(Cx * By) + ABS_F(Cy * Bx) + ABS_F(Ax * Cy) + ABS_F(Ay * Cx) +
+               ABS_F(Bx * Ay) + ABS_F(By * Ax);
+    float e = zm * pu * T_ERROR, lo = tmin * det, hi = tmax * det;
     bool near_bound = ABS_F(T - lo) <= e || ABS_F(T - hi) <= e;
 #ifdef ANY_HIT
     return near_bound;             /* no best to keep: an accepted hit ends the ray */
@@ -179,7 +184,8 @@ ALWAYS_INLINE bool tri_hit(global const float *tri8, uint k, const Ray *r, float
     *u_out = sgn * V * inv_det;   /* Embree: p = (1-u-v) v0 + u v1 + v v2 */
     *v_out = sgn * W * inv_det;
 #ifdef HAVE_FP64
-    if (t_coarse(r->sz * Az, r->sz * Bz, r->sz * Cz, det, T, tmin, tmax)) {
+    if (t_coarse(r->sz * Az, r->sz * Bz, r->sz * Cz, det, T, tmin, tmax, Ax, Ay, Bx, By, Cx,
+                 Cy)) {
         /* T is a weighted sum of the corners' distances along the ray, far larger than
          * t here: float loses (extent / t) 2^-24 of it, so the range and, through the
          * best t, the nearest hit are decided in double, from the same sheared corners

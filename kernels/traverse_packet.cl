@@ -137,7 +137,8 @@ ALWAYS_INLINE void leaf_packet(global const float8 *tri8, uint first, uint count
             T = flip ? -T : T;
 #ifdef HAVE_FP64
             /* too coarse a T (ray.h t_coarse): tri_hit decides in double, as on edges */
-            int8 coarse = t_coarse8(ok, za, zb, zc, det, T, s->tmin, block_best);
+            int8 coarse = t_coarse8(ok, za, zb, zc, det, T, s->tmin, block_best, Ax, Ay, Bx,
+                                    By, Cx, Cy);
             ok &= ~coarse;
             coarse_bits[k - k0] = MASK8(coarse);
             any_edge |= coarse_bits[k - k0];
