@@ -121,6 +121,7 @@ class DynamicBVH:
         self._refit_seconds = None         # a steady refit (not a new tree's first)
         self._first_refit_seconds = None
         self._growth = None                # learned degradation growth per frame
+        self._valence = None               # face corners per vertex (changed= checks)
         self._build(as_mesh(mesh))
         if self.trace_cost is None and policy == "auto" and self.rays_per_frame:
             self._probe()
@@ -180,7 +181,8 @@ class DynamicBVH:
     def update(self, vertices, changed=None) -> BVH:
         """Moves to the next frame's vertex positions ((V, 3), the same faces): refits or
         rebuilds per the policy and returns the tree (also self.bvh). changed: as for
-        BVH.refit (only used when it refits)."""
+        BVH.refit (used when it refits; a face left out whose vertex moved is a
+        ValueError whatever the policy does)."""
         t0 = time.perf_counter()
         if changed is not None:                 # checked on every path, used by refits
             from .refit import check_changed
@@ -189,10 +191,16 @@ class DynamicBVH:
         # rejected frame, bad vertices say, left a rebuild marked forced)
         action, forced, eager = self._choose()
         if action == "rebuild":
-            from .refit import _with_vertices, check_vertices
+            from .refit import (_check_unlisted_unmoved, _unique_faces, _vertex_use,
+                                _with_vertices, check_changed, check_vertices)
             mesh = self.bvh.mesh
             v32 = check_vertices(mesh, vertices)
             refitted = None
+            if changed is not None:      # a refit checks this; a rebuild alone would not
+                if self._valence is None:
+                    self._valence = _vertex_use(mesh)[0]       # the faces never change
+                _check_unlisted_unmoved(self._valence, mesh, v32, _unique_faces(
+                    check_changed(changed, mesh.n_faces), mesh.n_faces))
             if self.policy == "auto" and self._since_build and not forced:
                 # refit first: its SAH against the fresh build's measures the degradation,
                 # and the better of the two trees goes on (KEEP_MARGIN)
@@ -231,10 +239,11 @@ class DynamicBVH:
             # (it also counts changes a fresh build would see, so it over-rebuilds)
             d = degradation if self._growth is None else \
                 1.0 + max(self._growth, 0.0) * self._since_build
-            # only a degraded tree adds (d == 1 with an inf rate made NaN, which no
-            # comparison ever passes: the policy then refitted for good)
-            excess = (self.trace_cost or 0.0) * self.rays_per_frame * sah * (1.0 - 1.0 / d) \
-                if d > 1 else 0.0
+            excess = (self.trace_cost or 0.0) * self.rays_per_frame * sah * (1.0 - 1.0 / d)
+            if not np.isfinite(excess):
+                # an overflowing rate: d == 1 made inf * 0 = NaN, which no comparison ever
+                # passes (the policy then refitted for good); only a degraded tree adds
+                excess = np.inf if d > 1 else 0.0
             self._excess += excess
             if self._since_build == 1:
                 self._first_excess = excess

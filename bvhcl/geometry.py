@@ -213,14 +213,18 @@ def too_small_to_hit(mesh: Mesh, s: float) -> np.ndarray:
     on the device (count_too_small, kernels/geometry.cl, the same rule in float)."""
     if mesh.n_faces == 0:
         return np.zeros(0, bool)
-    tri = mesh.triangles().astype(np.float64)
-    # an edge as given (one that vanishes in units of s was lost too), and not a face
-    # the traversal never hits anyway (degenerate: stored as its first corner)
-    edge = (tri[:, 1] != tri[:, 0]).any(axis=1) | (tri[:, 2] != tri[:, 0]).any(axis=1)
-    edge &= ~zero_area(mesh.triangles())
-    tri = (mesh.triangles() * np.float32(s)).astype(np.float64)
+    t32 = mesh.triangles()
+    tri = (t32 * np.float32(s)).astype(np.float64)
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    return edge & (3.0 * np.abs(np.cross(e1, e2)).max(axis=1) < 2.0 ** -126)
+    tiny = 3.0 * np.abs(np.cross(e1, e2)).max(axis=1) < 2.0 ** -126
+    few = np.flatnonzero(tiny)        # usually none: the checks below only for these
+    if len(few):
+        # an edge as given (one that vanishes in units of s was lost too), and not a
+        # face the traversal never hits anyway (degenerate: stored as its first corner)
+        t = t32[few]
+        edge = (t[:, 1] != t[:, 0]).any(axis=1) | (t[:, 2] != t[:, 0]).any(axis=1)
+        tiny[few] = edge & ~zero_area(t)
+    return tiny
 
 
 def lost_counter(dev: Device):

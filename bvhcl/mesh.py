@@ -54,12 +54,19 @@ class Mesh:
         try:
             tm = trimesh.load(str(path), force="mesh", process=False)
         except Exception as e:  # trimesh raises many types for broken files
-            # the first failure: a broken binary STL raised a header error, then trimesh's
-            # retry as text a decode error, then that retry's optional module was missing
-            while isinstance(e.__context__, Exception):
+            # trimesh tries formats in turn (an STL as binary, then as text, which wants
+            # an optional module): the last failure that is not a missing module, and
+            # the first where that differs (a cut binary STL's header length)
+            chain = []
+            while isinstance(e, Exception):
+                if not isinstance(e, ImportError):
+                    chain.append(e)
                 e = e.__context__
-            raise ValueError(f"mesh file {str(path)!r} could not be read "
-                             f"({type(e).__name__}: {e})") from None
+            last, first = (chain[0], chain[-1]) if chain else (None, None)
+            why = f"{type(last).__name__}: {last}" if last else "unknown error"
+            if first is not last:
+                why += f"; first tried: {type(first).__name__}: {first}"
+            raise ValueError(f"mesh file {str(path)!r} could not be read ({why})") from None
         if not hasattr(tm, "faces") or len(getattr(tm, "faces", [])) == 0:
             if path.stat().st_size:
                 # garbage read as OBJ, an STL cut short after its header: an empty mesh,

@@ -210,16 +210,28 @@ def _aligned_empty(shape, align=4096):
     return raw[off:off + nbytes].view(np.float32).reshape(shape)
 
 
-def _check_unlisted_unmoved(st, mesh: Mesh, v32: np.ndarray, listed) -> None:
+def _unique_faces(faces: np.ndarray, n_faces: int) -> np.ndarray:
+    """Sorted distinct face indices: by a sort when few, by a mask over the faces when
+    many (a sort of 1.3M indices takes ~0.1 s, the mask ~2 ms)."""
+    if len(faces) * 64 < n_faces:
+        return np.unique(faces)
+    mask = np.zeros(n_faces, bool)
+    mask[faces] = True
+    return np.flatnonzero(mask)
+
+
+def _check_unlisted_unmoved(valence, mesh: Mesh, v32: np.ndarray, listed) -> None:
     """ValueError unless every face with a moved vertex is among `listed` (unique face
     indices): a partial refit recomputes only those, and an unlisted face that moved
-    left a tree whose boxes miss its triangles (validate failed, rays missed). One pass
-    over the vertices; the moved vertices' corners (st.valence) against those of the
-    listed faces: no pass over every face unless one is missing."""
+    left a tree whose boxes miss its triangles (validate failed, rays missed). Also where
+    the refit would take the full walk anyway, and in DynamicBVH's rebuilds: changed=
+    means the same everywhere. One pass over the vertices; the moved vertices' corners
+    (valence: face corners per vertex, _vertex_use) against those of the listed faces: no
+    pass over every face unless one is missing."""
     # the moved vertices, usually few: ~1 ms for 655k vertices (a mask by any(axis=1)
     # and a dot with the valence took ~9)
     moved = np.unique(np.flatnonzero(v32 != mesh.vertices) // 3)
-    if int(st.valence[moved].sum()) == int(np.isin(mesh.faces[listed], moved).sum()):
+    if int(valence[moved].sum()) == int(np.isin(mesh.faces[listed], moved).sum()):
         return
     mask = np.zeros(len(v32), bool)
     mask[moved] = True
@@ -300,10 +312,10 @@ def refit(bvh, vertices, changed=None):
     v32 = check_vertices(mesh, vertices, st.used)
     if faces_changed is None and _same_positions(v32, mesh.vertices):
         return bvh                                  # identical frame: one compare, no kernels
+    if faces_changed is not None:       # on the walk's path too: one rule for changed=
+        faces_changed = _unique_faces(faces_changed, F)
+        _check_unlisted_unmoved(st.valence, mesh, v32, faces_changed)
     partial = faces_changed is not None and len(faces_changed) <= WALK_ABOVE * F
-    if partial:
-        faces_changed = np.unique(faces_changed)
-        _check_unlisted_unmoved(st, mesh, v32, faces_changed)
     bvh.sah_at_build                                # pin the build-time SAH before boxes move
     t0 = time.perf_counter()
     dev, bufs = bvh._device_buffers()
@@ -439,8 +451,8 @@ def refit_wide(wide, vertices, changed=None):
         wide._refit_state = st
     v32 = check_vertices(mesh, vertices, st.used)
     if faces_changed is not None:
-        faces_changed = np.unique(faces_changed)
-        _check_unlisted_unmoved(st, mesh, v32, faces_changed)
+        faces_changed = _unique_faces(faces_changed, F)
+        _check_unlisted_unmoved(st.valence, mesh, v32, faces_changed)
     t0 = time.perf_counter()
     dev, bufs = wide._device_buffers()
     tris_buf = _own_tris(wide, st, dev, bufs)

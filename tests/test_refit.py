@@ -134,12 +134,16 @@ def test_partial_refit_equals_full(method, path, monkeypatch):
 
 
 @pytest.mark.parametrize("width", [0, 4, 8])
-def test_partial_refit_refuses_a_moved_face_it_was_not_told_of(width):
+@pytest.mark.parametrize("walk", [False, True])
+def test_partial_refit_refuses_a_moved_face_it_was_not_told_of(width, walk, monkeypatch):
     """changed= that misses a face whose vertex moved is refused before anything is
     touched: the partial refit recomputes only the listed faces' leaves, and the tree
     (whose mesh takes every new vertex) had boxes missing its triangles (reviewer's
     repro: validate failed, 16 of 3000 rays missed). Listing more than moved, or a face
     twice, is fine."""
+    from bvhcl import refit as refit_module
+    if walk:        # a binary refit of this many faces takes the full walk: same rule
+        monkeypatch.setattr(refit_module, "WALK_ABOVE", 0.0)
     mesh = scenes.icosphere(3)
     bvh = bvhcl.build(mesh, method="binned_sah")
     tree = bvh.collapse(width) if width else bvh
@@ -157,6 +161,13 @@ def test_partial_refit_refuses_a_moved_face_it_was_not_told_of(width):
     tree.refit(v, changed=extra).validate()
     if not width:                     # the level path writes a full refit's nodes
         assert snapshot(tree)[0] == snapshot(bvhcl.build(mesh, method="binned_sah").refit(v))[0]
+    if width == 0 and not walk:       # DynamicBVH: whatever its policy does with the frame
+        for policy in ("rebuild", "refit", "auto"):
+            dyn = bvhcl.DynamicBVH(mesh, policy=policy, rays_per_frame=0)
+            with pytest.raises(ValueError, match="changed: .* faces moved but are not listed"):
+                dyn.update(v, changed=np.arange(10))
+            assert dyn.frames == 0
+            dyn.update(v, changed=moved).validate()
 
 
 def test_empty_changed_touches_nothing():
