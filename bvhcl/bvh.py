@@ -257,11 +257,9 @@ def read_npz(path: pathlib.Path) -> dict:
             return {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise ValueError(f"{path}: no such file") from None
-    except ValueError as e:
-        if str(e).startswith(f"{path}:"):
-            raise
-        raise ValueError(f"{path}: not a readable bvhcl .npz file (ValueError: {e})") from None
     except Exception as e:
+        if isinstance(e, ValueError) and str(e).startswith(f"{path}:"):
+            raise
         raise ValueError(f"{path}: not a readable bvhcl .npz file ({type(e).__name__}: {e})") from None
 
 

@@ -184,23 +184,24 @@ class DynamicBVH:
         BVH.refit (used when it refits; a face left out whose vertex moved is a
         ValueError whatever the policy does)."""
         t0 = time.perf_counter()
+        faces_changed = None
         if changed is not None:                 # checked on every path, used by refits
             from .refit import check_changed
-            check_changed(changed, self.bvh.mesh.n_faces)
+            faces_changed = check_changed(changed, self.bvh.mesh.n_faces)
         # the policy's choice changes its state only once the frame went through (a
         # rejected frame, bad vertices say, left a rebuild marked forced)
         action, forced, eager = self._choose()
         if action == "rebuild":
             from .refit import (_check_unlisted_unmoved, _unique_faces, _vertex_use,
-                                _with_vertices, check_changed, check_vertices)
+                                _with_vertices, check_vertices)
             mesh = self.bvh.mesh
             v32 = check_vertices(mesh, vertices)
             refitted = None
-            if changed is not None:      # a refit checks this; a rebuild alone would not
+            if faces_changed is not None:   # a refit checks this; a rebuild alone would not
                 if self._valence is None:
                     self._valence = _vertex_use(mesh)[0]       # the faces never change
-                _check_unlisted_unmoved(self._valence, mesh, v32, _unique_faces(
-                    check_changed(changed, mesh.n_faces), mesh.n_faces))
+                _check_unlisted_unmoved(self._valence, mesh, v32,
+                                        _unique_faces(faces_changed, mesh.n_faces))
             if self.policy == "auto" and self._since_build and not forced:
                 # refit first: its SAH against the fresh build's measures the degradation,
                 # and the better of the two trees goes on (KEEP_MARGIN)

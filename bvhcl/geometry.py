@@ -209,8 +209,9 @@ def too_small_to_hit(mesh: Mesh, s: float) -> np.ndarray:
     although they have an edge: its determinant, the triangle's doubled area projected
     along the ray, is at most sqrt(3) |e1 x e2| <= 3 x the largest cross component (the
     ray's dominant component is at least 1/sqrt(3) of it), here below float32's smallest
-    normal, which the test rejects. On the host, for one-leaf scenes; builds count them
-    on the device (count_too_small, kernels/geometry.cl, the same rule in float)."""
+    normal, which the test rejects (degenerate faces, never hit anyway, not counted). On
+    the host, for one-leaf scenes and loads; builds and refits count them on the device
+    (kernels/geometry.cl count_rows_lost: a float filter, then this rule in double)."""
     if mesh.n_faces == 0:
         return np.zeros(0, bool)
     t32 = mesh.triangles()
@@ -228,7 +229,7 @@ def too_small_to_hit(mesh: Mesh, s: float) -> np.ndarray:
 
 
 def lost_counter(dev: Device):
-    """kernels/geometry.cl count_lost's (count, first position) buffer, zero faces yet."""
+    """kernels/geometry.cl count_rows_lost's (count, first position) buffer, no face yet."""
     return dev.to_device(np.array([0, 0xFFFFFFFF], np.uint32))
 
 

@@ -68,11 +68,12 @@ class Mesh:
                 why += f"; first tried: {type(first).__name__}: {first}"
             raise ValueError(f"mesh file {str(path)!r} could not be read ({why})") from None
         if not hasattr(tm, "faces") or len(getattr(tm, "faces", [])) == 0:
-            if path.stat().st_size:
+            size = path.stat().st_size
+            if size:
                 # garbage read as OBJ, an STL cut short after its header: an empty mesh,
                 # which bvhcl builds and traces, but most likely not what was meant
-                warnings.warn(f"mesh file {str(path)!r}: no triangles read from "
-                              f"{path.stat().st_size} bytes", UserWarning, stacklevel=2)
+                warnings.warn(f"mesh file {str(path)!r}: no triangles read from {size} bytes",
+                              UserWarning, stacklevel=2)
             if getattr(tm, "vertices", None) is None or len(tm.vertices) == 0:
                 return cls(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32))
         return cls.from_trimesh(tm)

@@ -231,10 +231,10 @@ def _check_unlisted_unmoved(valence, mesh: Mesh, v32: np.ndarray, listed) -> Non
     # the moved vertices, usually few: ~1 ms for 655k vertices (a mask by any(axis=1)
     # and a dot with the valence took ~9)
     moved = np.unique(np.flatnonzero(v32 != mesh.vertices) // 3)
-    if int(valence[moved].sum()) == int(np.isin(mesh.faces[listed], moved).sum()):
-        return
     mask = np.zeros(len(v32), bool)
     mask[moved] = True
+    if int(valence[moved].sum()) == int(mask[mesh.faces[listed]].sum()):
+        return
     unlisted = mask[mesh.faces].any(axis=1)
     unlisted[listed] = False
     bad = np.flatnonzero(unlisted)

@@ -5,8 +5,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .device import Device
 from .cost import real_number
+from .device import Device
 from .mesh import is_real_dtype
 
 STACK_SIZES = (32, 64, 128, 256)   # few sizes: each one is a separate compiled program
