@@ -294,7 +294,7 @@ def refit(bvh, vertices, changed=None):
     changed: None (refit everything), or the faces whose vertices moved (indices or a
     bool mask over faces): only the leaves holding them and their ancestors are
     recomputed; a face not listed whose vertex moved is a ValueError (one pass over the
-    vertices: ~1.5 ms for 655k, on a ~4.5 ms refit of 1,800 faces). An empty `changed` returns
+    vertices: ~1.2 ms for 655k, on a ~4.3 ms refit of 1,800 faces). An empty `changed` returns
     at once and leaves the BVH as it is (vertices' shape checked, its values not read);
     so does a frame whose vertices equal the current ones (one comparison pass, no
     kernels). Bad input raises ValueError before anything is touched. Returns the BVH;
