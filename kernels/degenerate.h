@@ -8,16 +8,22 @@
 #ifdef cl_khr_fp64
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 #define DEGENERATE_FP64 1
-/* (q - p) x (r - p) is exactly zero in double, by the host test's operations (numpy in
- * float64 from the float32 corners, no fused multiply-adds), so both give the same
- * answer. */
-inline bool cross_is_zero(float4 p, float4 q, float4 r)
+/* (q - p) x (r - p) in double, by the host's operations (numpy in float64 from the
+ * float32 corners, no fused multiply-adds): exactly zero where the host's test says so
+ * (cross_is_zero), and geometry.cl's lost-face rule. */
+inline double3 cross_double(float4 p, float4 q, float4 r)
 {
 #pragma OPENCL FP_CONTRACT OFF
     double ux = (double)q.x - (double)p.x, uy = (double)q.y - (double)p.y;
     double uz = (double)q.z - (double)p.z, vx = (double)r.x - (double)p.x;
     double vy = (double)r.y - (double)p.y, vz = (double)r.z - (double)p.z;
-    return uy * vz - uz * vy == 0.0 && uz * vx - ux * vz == 0.0 && ux * vy - uy * vx == 0.0;
+    return (double3)(uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx);
+}
+
+inline bool cross_is_zero(float4 p, float4 q, float4 r)
+{
+    double3 c = cross_double(p, q, r);
+    return c.x == 0.0 && c.y == 0.0 && c.z == 0.0;
 }
 #else
 /* without doubles an estimate (products of small edges can round to zero): it only

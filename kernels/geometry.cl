@@ -87,15 +87,13 @@ kernel void gather_boxes(global const Box *boxes, global const uint *prim_order,
  * gather_triangles took ~2.6 ms more on icosphere(8) (interleaved). */
 #ifdef DEGENERATE_FP64
 /* 3 x the largest component of (q - p) x (w - p) below FLT_MIN, in double (the host's
- * too_small_to_hit rule) */
+ * too_small_to_hit rule; degenerate.h's cross) */
 inline bool tiny_in_double(float4 p, float4 q, float4 w)
 {
-#pragma OPENCL FP_CONTRACT OFF
-    double ex = (double)q.x - p.x, ey = (double)q.y - p.y, ez = (double)q.z - p.z;
-    double fx = (double)w.x - p.x, fy = (double)w.y - p.y, fz = (double)w.z - p.z;
-    double gx = ey * fz - ez * fy, gy = ez * fx - ex * fz, gz = ex * fy - ey * fx;
-    gx = gx < 0.0 ? -gx : gx; gy = gy < 0.0 ? -gy : gy; gz = gz < 0.0 ? -gz : gz;
-    return 3.0 * (gx > gy ? (gx > gz ? gx : gz) : (gy > gz ? gy : gz)) < (double)FLT_MIN;
+    double3 c = cross_double(p, q, w);
+    c = c < 0.0 ? -c : c;
+    return 3.0 * (c.x > c.y ? (c.x > c.z ? c.x : c.z) : (c.y > c.z ? c.y : c.z)) <
+           (double)FLT_MIN;
 }
 #endif
 

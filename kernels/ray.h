@@ -145,6 +145,18 @@ inline bool t_coarse(float za, float zb, float zc, float det, float T, float tmi
 #endif
 }
 
+/* A t decided inside [tmin, tmax) kept there after its float rounding: the range's edge
+ * where it rounds outside (nextafter(tmax, -inf) by operators: the builtin is an
+ * out-of-line call on PoCL 3.0). tri_hit's double decisions and refine_t. */
+inline float into_range(float t, float tmin, float tmax)
+{
+    if (t < tmin) t = tmin;
+    if (t >= tmax)
+        t = as_float(tmax > 0.0f ? as_uint(tmax) - 1u :
+                     (tmax == 0.0f ? 0x80000001u : as_uint(tmax) + 1u));
+    return t;
+}
+
 /* Watertight ray/triangle test (Woop, Benthin, Wald 2013) of triangle k of tri8, read
  * by component so the ray's axis permutation costs no branches. Accepts
  * tmin <= t < tmax. */
@@ -204,14 +216,8 @@ ALWAYS_INLINE bool tri_hit(global const float *tri8, uint k, const Ray *r, float
         double dd = u + v + w, tt = (u * az + v * bz + w * cz) * dz;
         if (dd < 0.0) { dd = -dd; tt = -tt; }
         if (!(dd > 0.0 && tt >= (double)tmin * dd && tt < (double)tmax * dd)) return false;
-        float t = (float)(tt / dd);
-        /* in range in double; its float rounding stays inside [tmin, tmax) */
-        if (t < tmin) t = tmin;
-        if (t >= tmax)                          /* nextafter(tmax, -inf), by operators */
-            t = as_float(tmax > 0.0f ? as_uint(tmax) - 1u :
-                         (tmax == 0.0f ? 0x80000001u : as_uint(tmax) + 1u));
-        *t_out = t;
-        return t < tmax;
+        *t_out = into_range((float)(tt / dd), tmin, tmax);   /* in range in double */
+        return *t_out < tmax;
     }
 #endif
     /* written so that a NaN T (a tiny direction: sz * Az overflows to +-inf on both
@@ -253,9 +259,7 @@ inline float refine_t(global const float *tri8, float tri_scale, uint k, float3 
     if (!(tp > -INFINITY && tp < INFINITY) || t == 0.0f) tp = t;
     /* the watertight test accepted the hit in [tmin, tmax): a t that rounds outside
      * (its own or the plane's) is reported at the range's edge */
-    if (tp < tmin) tp = tmin;
-    if (tp >= tmax) tp = nextafter(tmax, -INFINITY);
-    return tp;
+    return into_range(tp, tmin, tmax);
 }
 #endif
 
