@@ -157,6 +157,16 @@ def get_device(device=None) -> "Device":
     return Device.of(_pick(device, candidates))
 
 
+def _as_is(a):
+    return a
+
+
+# Device.run's conversion of Python scalars (by exact type: a dict lookup per argument
+# instead of isinstance chains, ~10 us of a small query's ~140); buffers, None and
+# numpy scalars pass as they are
+_SCALAR_ARG = {bool: np.uint32, np.bool_: np.uint32, int: np.uint32, float: np.float32}
+
+
 class Timer:
     """Collects profiling events per stage; seconds() sums device execution time."""
 
@@ -278,18 +288,25 @@ class Device:
 
     def write_view(self, array: np.ndarray) -> cl.Buffer:
         """A buffer that one call's kernels write their results into, read back with
-        fetch(): on a CPU device the (contiguous) array itself (USE_HOST_PTR: no copy
-        out), elsewhere a pooled buffer."""
-        if self.is_cpu and array.nbytes:
+        fetch(): on a CPU device and from MAP_MIN bytes the (contiguous) array itself
+        (USE_HOST_PTR, no copy out), else a pooled buffer."""
+        if self._maps(array):
             return cl.Buffer(self.context, cl.mem_flags.WRITE_ONLY | cl.mem_flags.USE_HOST_PTR,
                              hostbuf=array)
         return self.empty(array.nbytes)
 
+    # A map and unmap costs ~35 us whatever the size; a blocking read ~18 us up to 64 KB,
+    # ~25 at 256 KB, ~130 at 4 MB (PoCL pthread): small results are read.
+    MAP_MIN = 256 * 1024
+
+    def _maps(self, array: np.ndarray) -> bool:
+        return self.is_cpu and array.nbytes >= self.MAP_MIN
+
     def fetch(self, buf: cl.Buffer, array: np.ndarray, wait: bool = True):
-        """The contents of write_view(array)'s buffer into `array`: on a CPU device a map
-        and unmap (the queue's commands finish first; no copy), elsewhere a read. With
-        wait=False returns an event to wait on instead."""
-        if self.is_cpu and array.nbytes:
+        """The contents of write_view(array)'s buffer into `array`: a map and unmap of
+        the array's own buffer (the queue's commands finish first; no copy), or a read.
+        With wait=False returns an event to wait on instead."""
+        if self._maps(array):
             mapped, ev = cl.enqueue_map_buffer(self.queue, buf, cl.map_flags.READ, 0,
                                                array.shape, array.dtype, is_blocking=True)
             mapped.base.release(self.queue)
@@ -360,16 +377,7 @@ class Device:
         ~10 us per scalar argument)."""
         if n <= 0:
             return None
-        conv = []
-        for a in args:
-            if isinstance(a, (bool, np.bool_)):
-                conv.append(np.uint32(a))
-            elif isinstance(a, int):
-                conv.append(np.uint32(a))
-            elif isinstance(a, float):
-                conv.append(np.float32(a))
-            else:
-                conv.append(a)
+        conv = [_SCALAR_ARG.get(type(a), _as_is)(a) for a in args]
         gsize = ((n + local - 1) // local) * local
         with self._launch:
             if kernel not in self._scalar_types:

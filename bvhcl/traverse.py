@@ -69,12 +69,13 @@ def check_rays(origins, directions, tmin, tmax, finite=True):
         if not is_real_dtype(a.dtype):
             raise ValueError(f"{name}: expected a real number or array, got "
                              f"{f'dtype {a.dtype}' if a.ndim else repr(lim)}")
-        a = a.astype(np.float64)
         if a.ndim == 0:
-            if np.isnan(a):
+            x = float(a)
+            if x != x:
                 raise ValueError(f"{name}: is NaN")
-            lims.append((None, float(_ceil_float32(a))))
+            lims.append((None, _ceil_float32_scalar(x)))
             continue
+        a = a.astype(np.float64)
         if a.shape != (n,):
             raise ValueError(f"{name}: expected a scalar or shape ({n},), got {a.shape}")
         if np.isnan(a).any():
@@ -92,6 +93,16 @@ def _ceil_float32(a: np.ndarray) -> np.ndarray:
         f = a.astype(np.float32)
     low = f.astype(np.float64) < a
     return np.where(low, np.nextafter(f, np.float32(np.inf)), f).astype(np.float32)
+
+
+def _ceil_float32_scalar(x: float) -> float:
+    """_ceil_float32 of one value, without numpy's per-call cost on 0-d arrays (~10 us
+    for a query's two limits)."""
+    with np.errstate(over="ignore"):
+        f = np.float32(x)
+    if float(f) < x:
+        f = np.nextafter(f, np.float32(np.inf))
+    return float(f)
 
 
 def raise_bad_rays(o, d):

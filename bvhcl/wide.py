@@ -433,9 +433,10 @@ def coherent(d: np.ndarray) -> bool:
     if n == 0:
         return True
     p = d[: n * PACKET].reshape(n, PACKET, 3)[:: max(1, n // PACKET_SAMPLES)][:PACKET_SAMPLES]
-    neg, axis = p < 0, np.abs(p).argmax(2)
-    alike = (neg == neg[:, :1]).all((1, 2)) & (axis == axis[:, :1]).all(1)
-    return bool(alike.mean() >= 0.5)
+    # one small int per ray, sign bits and dominant axis: few numpy calls (each ~1-2 us,
+    # most of a small query's test)
+    sig = (p < 0) @ np.array([1, 2, 4], np.uint8) + np.abs(p).argmax(2).astype(np.uint8) * 8
+    return bool(2 * (sig == sig[:, :1]).all(1).sum() >= len(sig))
 
 
 def trace_wide(dev, bufs, tri_scale: float, n_nodes: int, width: int, depth: int, origins,

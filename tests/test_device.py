@@ -234,3 +234,21 @@ def test_handoff_paths_build_the_same_tree(method, monkeypatch):
 def test_bad_device_choice_is_a_value_error(spec, msg):
     with pytest.raises(ValueError, match=msg):
         bvhcl.get_device(spec)
+
+
+@pytest.mark.parametrize("n", [1, 100, 20_000])
+def test_results_are_the_same_mapped_or_read(n, monkeypatch):
+    """Query results come back by a map of the result arrays' own buffers (large) or a
+    read from a pooled buffer (small, Device.MAP_MIN): both give the same hits."""
+    mesh = scenes.icosphere(3)
+    bvh = bvhcl.build(mesh)
+    wide = bvh.collapse(8)
+    o, d = rays.random_rays(mesh, n, seed=2)
+    got = {}
+    for map_min in (1, 1 << 40):
+        monkeypatch.setattr(bvhcl.device.Device, "MAP_MIN", map_min)
+        h, hw = bvh.intersect(o, d, return_steps=True), wide.intersect(o, d)
+        got[map_min] = (h.t, h.prim, h.u, h.v, h.steps, hw.t, hw.prim, wide.occluded(o, d))
+    for a, b in zip(*got.values()):
+        assert np.array_equal(a, b)
+    assert (got[1][1] >= 0).any()
