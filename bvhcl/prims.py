@@ -74,6 +74,7 @@ MSD_MIN = 1 << 17        # pairs: from here radix_sort scatters by the top digit
                          # 200k 2.3 against 3.7; narrower digits for small buckets lost)
 MSD_SKEW = 8             # ... unless a bucket holds more than n / MSD_SKEW pairs
 LOCAL_DIGIT_BITS = 12    # kernels/prims.cl radix_local's widest digit
+SMALL_SORT = 1 << 16     # pairs: up to here one work-item sorts them all (radix_small)
 
 
 def radix_sort(dev: Device, keys, values, n: int, key_bits: int = 32, timer: Timer | None = None,
@@ -87,7 +88,10 @@ def radix_sort(dev: Device, keys, values, n: int, key_bits: int = 32, timer: Tim
     where it stays in cache: the sort stage of icosphere(8)'s LBVH build 11.3-11.8 ->
     7.5-7.7 ms (alternating processes), random keys alike. A bucket of more than n / MSD_SKEW pairs would leave one core a
     large share of the work, out of cache: then (one read of the top digit's counts
-    decides), below MSD_MIN and off CPUs, LSD passes of 8 bits over the whole array."""
+    decides), below MSD_MIN and off CPUs, LSD passes of 8 bits over the whole array.
+    Up to SMALL_SORT (64k) pairs on a CPU, one work-item sorts them all in cache
+    (radix_small, the buckets' code): one launch instead of 3-4 per digit (1k pairs
+    223 -> 73 us, 64k 1260 -> 880; at 100k the passes win)."""
     key_dtype = np.dtype(key_dtype)
     if n <= 1:
         return keys, values
@@ -114,6 +118,11 @@ def radix_sort(dev: Device, keys, values, n: int, key_bits: int = 32, timer: Tim
                 hist, dst_k, dst_v, local=1, timer=timer, stage=stage)
         return True
 
+    if n <= SMALL_SORT and (dev.is_cpu or dev.is_oclgrind):
+        passes = -(-key_bits // LOCAL_DIGIT_BITS)
+        dev.run(ks["radix_small"], 1, keys, values, k2, v2, n, key_bits,
+                -(-key_bits // passes), passes, local=1, timer=timer, stage=stage)
+        return (keys, values) if passes % 2 == 0 else (k2, v2)
     low = key_bits - 8
     # CPUs only (and Oclgrind, which checks it): radix_local's 16 KB of counters per
     # work-item would spill on a GPU (and the whole sort is laid out for a CPU's few

@@ -138,19 +138,19 @@ kernel void radix_scatter(global const KEY_T *keys_in, global const uint *vals_i
  * wider digits there cost nothing (1.31M pairs: ~35% less than four 8-bit passes). */
 #define LOCAL_DIGIT_BITS 12
 #define LOCAL_INSERTION 64
-kernel void radix_local(global KEY_T *keys_a, global uint *vals_a, global KEY_T *keys_b,
-                        global uint *vals_b, uint n, global const uint *offsets, uint nblocks,
-                        uint digit_bits, uint passes)
+
+/* Sorts pairs [begin, end) by their low `bits` key bits in one work-item: `passes`
+ * stable LSD passes of `digit_bits` bits (<= LOCAL_DIGIT_BITS; the last one only up to
+ * `bits`), ping-ponging between a and b, so the result is in a after an even number of
+ * passes, else in b; up to LOCAL_INSERTION pairs, where the counters would cost more
+ * than the pairs, a stable insertion sort in a (copied to b after an odd number of
+ * passes). */
+inline void sort_range(global KEY_T *keys_a, global uint *vals_a, global KEY_T *keys_b,
+                       global uint *vals_b, uint begin, uint end, uint bits, uint digit_bits,
+                       uint passes)
 {
-    uint d = spread_index(get_global_id(0), get_global_size(0));
-    if (d >= 256u) return;
-    uint begin = offsets[d * nblocks];
-    uint end = d < 255u ? offsets[(d + 1) * nblocks] : n;
     if (end - begin <= LOCAL_INSERTION) {
-        /* the counters would cost more than the pairs: a stable insertion sort by the
-         * low bits, in a, copied to b after an odd number of passes */
-        KEY_T low = passes * digit_bits >= 8u * sizeof(KEY_T) ? ~(KEY_T)0
-                                                              : ((KEY_T)1 << (passes * digit_bits)) - 1u;
+        KEY_T low = bits >= 8u * sizeof(KEY_T) ? ~(KEY_T)0 : ((KEY_T)1 << bits) - 1u;
         for (uint i = begin + 1; i < end; ++i) {
             KEY_T k = keys_a[i];
             uint v = vals_a[i], j = i;
@@ -166,11 +166,11 @@ kernel void radix_local(global KEY_T *keys_a, global uint *vals_a, global KEY_T 
         return;
     }
     uint cnt[1u << LOCAL_DIGIT_BITS];
-    uint ndig = 1u << digit_bits;
     global KEY_T *sk = keys_a, *dk = keys_b;
     global uint *sv = vals_a, *dv = vals_b;
     for (uint p = 0; p < passes; ++p) {
         uint shift = p * digit_bits;
+        uint ndig = 1u << OP_MIN(digit_bits, bits - shift);
         for (uint k = 0; k < ndig; ++k) cnt[k] = 0;
         for (uint i = begin; i < end; ++i) cnt[(uint)(sk[i] >> shift) & (ndig - 1u)]++;
         uint run = begin;
@@ -184,6 +184,34 @@ kernel void radix_local(global KEY_T *keys_a, global uint *vals_a, global KEY_T 
         global KEY_T *t = sk; sk = dk; dk = t;
         global uint *u = sv; sv = dv; dv = u;
     }
+}
+
+/* The second half of the MSD-first sort (prims.py radix_sort): after one scatter by
+ * the top 8 bits, bucket spread_index(g) of the 256, [offsets[d * nblocks], the next
+ * bucket's start), is sorted by its bits below the top digit (sort_range). A bucket
+ * (~n / 256 pairs) stays in the core's cache through its passes, which the whole-array
+ * passes do not, and wider digits there cost nothing (1.31M pairs: ~35% less than four
+ * 8-bit passes). */
+kernel void radix_local(global KEY_T *keys_a, global uint *vals_a, global KEY_T *keys_b,
+                        global uint *vals_b, uint n, global const uint *offsets, uint nblocks,
+                        uint digit_bits, uint passes)
+{
+    uint d = spread_index(get_global_id(0), get_global_size(0));
+    if (d >= 256u) return;
+    uint begin = offsets[d * nblocks];
+    uint end = d < 255u ? offsets[(d + 1) * nblocks] : n;
+    sort_range(keys_a, vals_a, keys_b, vals_b, begin, end, passes * digit_bits, digit_bits,
+               passes);
+}
+
+/* A small array whole, in one work-item (prims.py SMALL_SORT): one launch instead of
+ * a histogram, scan and scatter per 8-bit digit. */
+kernel void radix_small(global KEY_T *keys_a, global uint *vals_a, global KEY_T *keys_b,
+                        global uint *vals_b, uint n, uint key_bits, uint digit_bits,
+                        uint passes)
+{
+    if (get_global_id(0) == 0)
+        sort_range(keys_a, vals_a, keys_b, vals_b, 0u, n, key_bits, digit_bits, passes);
 }
 
 kernel void iota(global uint *out, uint n)

@@ -138,6 +138,24 @@ def test_radix_sort_bucket_path_matches_whole_array_passes(device, monkeypatch):
     _check_sorted(keys, *got, 30)
 
 
+@pytest.mark.parametrize("key_bits", [8, 12, 13, 30, 32, 63])
+@pytest.mark.parametrize("n", [2, 3, 64, 65, 1000, 4097, 65_536])
+def test_radix_sort_small_path_matches_whole_array_passes(device, key_bits, n, monkeypatch):
+    """Up to SMALL_SORT pairs one work-item sorts them all (radix_small: insertion up to
+    64, else 1-6 passes, both parities); it must give the whole-array passes' result.
+    The bits above key_bits are set at random and must not count; duplicates check
+    stability."""
+    rng = np.random.default_rng(n + key_bits)
+    dtype = np.uint64 if key_bits > 32 else np.uint32
+    keys = rng.integers(0, 2**63, n, dtype=np.uint64).astype(dtype)
+    keys[::5] = keys[1]
+    got = _sort(device, keys, key_bits=key_bits)
+    monkeypatch.setattr(prims, "SMALL_SORT", 0)
+    want = _sort(device, keys, key_bits=key_bits)
+    assert (got[0] == want[0]).all() and (got[1] == want[1]).all()
+    _check_sorted(keys, *got, key_bits)
+
+
 def test_radix_sort_carries_arbitrary_values(device):
     rng = np.random.default_rng(3)
     keys = rng.integers(0, 1000, 20_000).astype(np.uint32)
