@@ -7,6 +7,7 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+import pyopencl.cltypes as cltypes
 
 from .device import Device, Timer
 from .mesh import Mesh, zero_area
@@ -302,23 +303,26 @@ MORTON_BITS = (30, 63)
 # An axis whose centroid extent is below this fraction of the largest extent carries
 # no information at 2^21 resolution: its bits go to the other axes.
 MORTON_FLAT = 2.0 ** -21
+FLT_MAX = float(np.finfo(np.float32).max)
 
 
 def morton_axes(lo, hi, bits: int):
     """(rows, n_axes, max_q): per live axis a row 2^b / extent on that axis, b the bits
-    it gets (bits split evenly; for two axes the first gets the smaller half)."""
-    ext = np.maximum(np.asarray(hi, np.float64)[:3] - np.asarray(lo, np.float64)[:3], 0.0)
-    big = ext.max() if ext.size else 0.0
+    it gets (bits split evenly; for two axes the first gets the smaller half). Python
+    floats (float64) throughout: numpy on 3-element arrays cost ~10x more per build."""
+    ext = [max(float(hi[a]) - float(lo[a]), 0.0) for a in range(3)]
+    big = max(ext)
     live = [a for a in range(3) if big > 0 and ext[a] > big * MORTON_FLAT]
     k = len(live)
     per = [bits // k + (1 if j >= k - bits % k else 0) for j in range(k)] if k else []
     rows = np.zeros((3, 4), np.float32)
     max_q = [0, 0, 0]
     for j, (a, b) in enumerate(zip(live, per)):
-        # one float below 2^b so that the far end quantises to 2^b - 1, not 2^b; at most
-        # FLT_MAX, not inf, where the extent is tiny (below ~1e-29): finite codes there
-        row = np.float64(np.nextafter(np.float32(2.0 ** b), np.float32(0))) / ext[a]
-        rows[j, a] = np.float32(min(row, float(np.finfo(np.float32).max)))
+        # one float32 below 2^b (2^b - 2^(b-24)) so that the far end quantises to
+        # 2^b - 1, not 2^b; at most FLT_MAX, not inf, where the extent is tiny (below
+        # ~1e-29): finite codes there
+        row = (2.0 ** b - 2.0 ** (b - 24)) / ext[a]
+        rows[j, a] = min(row, FLT_MAX)
         max_q[j] = (1 << b) - 1
     return rows, k, max_q
 
@@ -342,7 +346,11 @@ def morton_codes(dev: Device, geom: Geometry, bits: int, timer: Timer, stage: st
     codes = dev.empty((8 if bits > 32 else 4) * n)
     ids = dev.empty(4 * n)
     lo = np.array([cb["lo"][0], cb["lo"][1], cb["lo"][2], 0], np.float32)
+    # float4 arguments as numpy scalars of pyopencl's float4 type: its invoker packs those
+    # directly (arrays took the slow path, ~60 us a launch)
+    lo, r0, r1, r2 = (np.ascontiguousarray(v, np.float32).view(cltypes.float4)[0]
+                      for v in (lo, rows[0], rows[1], rows[2]))
     lanes = 4 if bits > 32 else 8    # codes per work-item (kernels/geometry.cl MORTON_LANES)
-    dev.run(ks["morton_codes"], -(-n // lanes), geom.centroids, n, lo, rows[0], rows[1], rows[2], k,
+    dev.run(ks["morton_codes"], -(-n // lanes), geom.centroids, n, lo, r0, r1, r2, k,
             *[np.uint64(q) for q in max_q], codes, ids, timer=timer, stage=stage)
     return codes, ids
