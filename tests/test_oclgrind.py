@@ -129,12 +129,16 @@ SORT_SCRIPT = r'''
 import numpy as np, bvhcl
 from bvhcl import device, prims
 dev = bvhcl.get_device("oclgrind")
-prims.MSD_MIN = 1024                    # the bucket path on a size Oclgrind runs quickly
 ran = []
 run = device.Device.run
 device.Device.run = lambda self, k, *a, **kw: (ran.append(k.function_name), run(self, k, *a, **kw))[1]
 rng = np.random.default_rng(5)
-for dtype, bits, n in ((np.uint32, 30, 3000), (np.uint64, 63, 1500), (np.uint32, 12, 1100)):
+small = prims.SMALL_SORT
+for dtype, bits, n, path in ((np.uint32, 30, 3000, "radix_local"), (np.uint64, 63, 1500, "radix_local"),
+                             (np.uint32, 12, 1100, "radix_local"), (np.uint32, 30, 700, "radix_small"),
+                             (np.uint64, 63, 300, "radix_small"), (np.uint32, 13, 40, "radix_small")):
+    # the bucket path on sizes Oclgrind runs quickly, or the one-work-item sort
+    prims.MSD_MIN, prims.SMALL_SORT = (1024, 0) if path == "radix_local" else (1 << 17, small)
     top = rng.integers(0, 256, n, dtype=np.uint64)
     top[: n // 2] = np.arange(n // 2) % 10   # ten buckets of 5%: counting passes; others tiny
     keys = ((top << np.uint64(bits - 8)) | rng.integers(0, 2**(bits - 8), n, dtype=np.uint64))
@@ -142,7 +146,7 @@ for dtype, bits, n in ((np.uint32, 30, 3000), (np.uint64, 63, 1500), (np.uint32,
     ran.clear()
     k, v = prims.radix_sort(dev, dev.to_device(keys), dev.to_device(np.arange(n, dtype=np.uint32)),
                             n, key_bits=bits, key_dtype=dtype)
-    assert "radix_local" in ran, ran
+    assert path in ran, ran
     want = np.argsort(keys & dtype((1 << bits) - 1), kind="stable")
     assert (dev.read(v, np.uint32, n) == want).all(), (dtype, bits)
 print("sorted")
@@ -152,7 +156,8 @@ print("sorted")
 @pytest.mark.oclgrind
 def test_radix_sort_bucket_path_clean_under_oclgrind():
     """radix_local (the sort's bucket passes) runs only from MSD_MIN pairs, beyond the
-    builds above: its insertion and counting paths, 32- and 64-bit keys."""
+    builds above: its insertion and counting paths, 32- and 64-bit keys; and radix_small
+    (the builds above run it too), its last digit cut at key_bits."""
     p = run_under_oclgrind(SORT_SCRIPT)
     assert p.returncode == 0 and "sorted" in p.stdout, p.stderr[-3000:]
     found = reports(p.stderr)
