@@ -35,7 +35,8 @@ from bvhcl.reference import EmbreeReference
 
 HERE = pathlib.Path(__file__).resolve().parent
 MESH_DIR = pathlib.Path(os.environ.get("BVHCL_MESHES", HERE.parents[1] / "shared" / "meshes"))
-STAGES = ("bounds", "morton", "sort", "hierarchy", "ploc", "finalize")
+STAGES = ("bounds", "morton", "sort", "hierarchy", "ploc", "treelet", "finalize")
+LBVH_STAGES = ("bounds", "morton", "sort", "hierarchy", "finalize")
 
 
 def time_build(mesh, method, runs, **opts):
@@ -97,12 +98,12 @@ def section_lbvh(runs, emb_runs, lines):
     lines += ["## LBVH build, icosphere(8): %d triangles" % mesh.n_faces, "",
               f"Embree build (median of {emb_runs}): **{emb * 1e3:.0f} ms**; target: LBVH "
               f"<= 1/8 of it ({emb / 8 * 1e3:.0f} ms).", "",
-              "| morton_bits | " + " | ".join(s for s in STAGES if s != "ploc") +
+              "| morton_bits | " + " | ".join(s for s in LBVH_STAGES) +
               " | device total | wall | wall / Embree | SAH |",
-              "|---:|" + "---:|" * (len(STAGES) + 3)]
+              "|---:|" + "---:|" * (len(LBVH_STAGES) + 4)]
     for bits in (30, 63):
         wall, dev, st, bvh = time_build(mesh, "lbvh", runs, morton_bits=bits)
-        row = " | ".join(f"{st.get(s, 0) * 1e3:.1f}" for s in STAGES if s != "ploc")
+        row = " | ".join(f"{st.get(s, 0) * 1e3:.1f}" for s in LBVH_STAGES)
         lines.append(f"| {bits} | {row} | {dev * 1e3:.1f} | {wall * 1e3:.1f} | "
                      f"{wall / emb:.3f} (1/{emb / wall:.1f}) | {bvh.stats()['sah']:.2f} |")
         print(lines[-1], flush=True)
@@ -132,20 +133,21 @@ def section_meshes(mesh_list, runs, emb_runs, lines):
               "PLOC, no treelets | PLOC, merges only | "
               + ("binned SAH ratio | " if have_binned else "") +
               "Embree build ms | LBVH ms (/Embree) | LBVH + treelets ms (/Embree) | "
-              "PLOC ms (/Embree) | "
+              "PLOC ms (/Embree) | PLOC treelet stage ms (/Embree) | "
               "PLOC no treelets ms (/Embree) | "
               "PLOC Mrays/s (nodes/ray) | " + ("binned Mrays/s (nodes/ray) |" if have_binned else ""),
               "|---|---:|---:|---:|---:|---:|---:|---:|" + ("---:|" if have_binned else "") +
-              "---:|---:|---:|---:|---:|---:|" + ("---:|" if have_binned else "")]
+              "---:|---:|---:|---:|---:|---:|---:|" + ("---:|" if have_binned else "")]
     ratios = {"lbvh": [], "lbvh_treelets": [], "ploc": [], "ploc_no_treelets": [],
               "ploc_merges": [], "binned": [], "lbvh_t": [], "lbvh_treelets_t": [],
-              "ploc_t": [], "ploc_no_treelets_t": []}
+              "ploc_t": [], "ploc_treelet_stage_t": [], "ploc_no_treelets_t": []}
     for name, mesh in mesh_list:
         emb = embree_build(mesh, emb_runs)
         ref_sah = bvhcl.build(mesh, method=ref).stats()["sah"]
         lw, _, _, lb = time_build(mesh, "lbvh", runs)
         ltw, _, _, ltb = time_build(mesh, "lbvh", runs, treelet_rounds=1)
-        pw, _, _, pb = time_build(mesh, "ploc", runs)
+        pw, _, pst, pb = time_build(mesh, "ploc", runs)
+        ptr = pst.get("treelet", 0.0)
         p0w, _, _, p0b = time_build(mesh, "ploc", runs, treelet_rounds=0)
         lr, pr = lb.stats()["sah"] / ref_sah, pb.stats()["sah"] / ref_sah
         p0r = p0b.stats()["sah"] / ref_sah
@@ -157,6 +159,7 @@ def section_meshes(mesh_list, runs, emb_runs, lines):
         ratios["ploc_no_treelets"].append(p0r)
         ratios["lbvh_t"].append(lw / emb)
         ratios["ploc_t"].append(pw / emb)
+        ratios["ploc_treelet_stage_t"].append(max(ptr, 1e-9) / emb)
         ratios["ploc_no_treelets_t"].append(p0w / emb)
         ratios["ploc_merges"].append(ploc_merges_only_sah(mesh) / ref_sah)
         cells = [name, f"{mesh.n_faces:,}", f"{ref_sah:.2f}", f"{lr:.3f}", f"{ltr:.3f}", f"{pr:.3f}",
@@ -167,7 +170,8 @@ def section_meshes(mesh_list, runs, emb_runs, lines):
             cells.append(f"{ratios['binned'][-1]:.3f}")
         cells += [f"{emb * 1e3:.1f}", f"{lw * 1e3:.1f} ({lw / emb:.2f})",
                   f"{ltw * 1e3:.1f} ({ltw / emb:.2f})",
-                  f"{pw * 1e3:.1f} ({pw / emb:.2f})", f"{p0w * 1e3:.1f} ({p0w / emb:.2f})"]
+                  f"{pw * 1e3:.1f} ({pw / emb:.2f})", f"{ptr * 1e3:.1f} ({ptr / emb:.2f})",
+                  f"{p0w * 1e3:.1f} ({p0w / emb:.2f})"]
         cells += [f"{mr:.2f} ({st:.1f})" for mr, st in
                   camera_mrays([pb, bb] if have_binned else [pb], mesh)]
         lines.append("| " + " | ".join(cells) + " |")
