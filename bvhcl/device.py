@@ -161,10 +161,22 @@ def _as_is(a):
     return a
 
 
-# Device.run's conversion of Python scalars (by exact type: a dict lookup per argument
-# instead of isinstance chains, ~10 us of a small query's ~140); buffers, None and
-# numpy scalars pass as they are
-_SCALAR_ARG = {bool: np.uint32, np.bool_: np.uint32, int: np.uint32, float: np.float32}
+def _convert(a):
+    """Device.run's argument conversion for types _SCALAR_ARG does not list: ints
+    (IntEnum and the like) become uint32, floats (np.float64 too) float32."""
+    if isinstance(a, (bool, np.bool_, int)):
+        return np.uint32(a)
+    if isinstance(a, float):
+        return np.float32(a)
+    return a
+
+
+# Device.run's conversion by exact type, the common ones (a dict lookup per argument
+# instead of isinstance chains: ~10 us of a small query's ~140); any other type goes
+# through _convert
+_SCALAR_ARG = {bool: np.uint32, np.bool_: np.uint32, int: np.uint32, float: np.float32,
+               cl.Buffer: _as_is, type(None): _as_is, np.float32: _as_is, np.uint32: _as_is,
+               np.uint64: _as_is, np.int32: _as_is}
 
 
 class Timer:
@@ -377,7 +389,7 @@ class Device:
         ~10 us per scalar argument)."""
         if n <= 0:
             return None
-        conv = [_SCALAR_ARG.get(type(a), _as_is)(a) for a in args]
+        conv = [_SCALAR_ARG.get(type(a), _convert)(a) for a in args]
         gsize = ((n + local - 1) // local) * local
         with self._launch:
             if kernel not in self._scalar_types:

@@ -311,7 +311,7 @@ def morton_axes(lo, hi, bits: int):
     it gets (bits split evenly; for two axes the first gets the smaller half). Python
     floats (float64) throughout: numpy on 3-element arrays cost ~10x more per build."""
     ext = [max(float(hi[a]) - float(lo[a]), 0.0) for a in range(3)]
-    big = max(ext)
+    big = max(ext) if all(e == e for e in ext) else math.nan   # NaN: no live axis
     live = [a for a in range(3) if big > 0 and ext[a] > big * MORTON_FLAT]
     k = len(live)
     per = [bits // k + (1 if j >= k - bits % k else 0) for j in range(k)] if k else []

@@ -93,7 +93,7 @@ def radix_sort(dev: Device, keys, values, n: int, key_bits: int = 32, timer: Tim
     (radix_small, the buckets' code): one launch instead of 3-4 per digit (1k pairs
     223 -> 73 us, 64k 1260 -> 880; at 100k the passes win)."""
     key_dtype = np.dtype(key_dtype)
-    if n <= 1:
+    if n <= 1 or key_bits <= 0:
         return keys, values
     ks = dev.kernels("prims.cl", KEY_T="ulong" if key_dtype.itemsize == 8 else "uint")
     block, nblocks = sort_blocks(n)

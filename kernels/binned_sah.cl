@@ -50,7 +50,10 @@ inline float4 axis_scale(Box cb, uint nbins)
                     ext.z > 0.0f && s.z < INFINITY ? s.z : 0.0f, 0.0f);
 }
 
-inline float4 centre(Box b) { return 0.5f * (b.lo + b.hi); }
+/* Halves first: lo + hi overflows past FLT_MAX / 2 (then every centre is inf and the
+ * bins degenerate); the same value as 0.5 * (lo + hi) wherever that one is finite
+ * and not subnormal. */
+inline float4 centre(Box b) { return 0.5f * b.lo + 0.5f * b.hi; }
 /* Ids are stored as normal floats in [2, 4) (bit 30 set): arithmetic on denormal w
  * lanes would cost a microcode assist per operation. Limits n to 2^30. */
 #define ID_TAG 0x40000000u

@@ -22,7 +22,7 @@ inline void prim_chunk(global const float *vertices, global const uint *faces, u
             float4 p = load_point(vertices, f.x), q = load_point(vertices, f.y);
             float4 r = load_point(vertices, f.z);
             float4 lo = vmin4(vmin4(p, q), r), hi = vmax4(vmax4(p, q), r);
-            float4 c = 0.5f * (lo + hi);
+            float4 c = 0.5f * lo + 0.5f * hi;    /* no overflow past FLT_MAX / 2 */
             if (with_boxes) {
                 STREAM_STORE(lo, &boxes[i].lo);
                 STREAM_STORE(hi, &boxes[i].hi);

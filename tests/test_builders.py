@@ -268,3 +268,21 @@ def test_option_errors_after_the_upload_do_not_crash():
 def test_option_types_are_named(kw, msg):
     with pytest.raises(ValueError, match=msg):
         bvhcl.build(scenes.icosphere(1), **kw)
+
+
+@pytest.mark.parametrize("method", bvhcl.methods())
+@pytest.mark.parametrize("z", [3.2e38, -3.3e38])
+def test_scenes_near_the_float_range_end_build_good_trees(method, z):
+    """Centroids are halves summed (kernels/geometry.cl, binned_sah.cl centre): lo + hi
+    overflowed past FLT_MAX / 2, every centroid went to inf and the trees degenerated
+    (icosphere(3) at z = 3e38: SAH 1.3-2.6x the same mesh's at the origin). The mesh
+    moved there is rounded to float32's grid there (2^104, ~1e-5 of its size), so the
+    trees may differ a little."""
+    sphere = scenes.icosphere(4)
+    v = np.ldexp(sphere.vertices.astype(np.float64), 120)
+    here = bvhcl.build(bvhcl.Mesh(v, sphere.faces), method=method)
+    v[:, 2] += z - (v[:, 2].max() if z > 0 else v[:, 2].min())
+    far = bvhcl.build(bvhcl.Mesh(v, sphere.faces), method=method)
+    far.validate()
+    assert np.isfinite(far.nodes["lo"]).all() and np.isfinite(far.nodes["hi"]).all()
+    assert far.stats()["sah"] <= 1.06 * here.stats()["sah"]

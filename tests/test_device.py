@@ -252,3 +252,23 @@ def test_results_are_the_same_mapped_or_read(n, monkeypatch):
     for a, b in zip(*got.values()):
         assert np.array_equal(a, b)
     assert (got[1][1] >= 0).any()
+
+
+def test_run_converts_python_and_numpy_scalars():
+    """Device.run turns bools and ints (subclasses too) into uint32 and floats
+    (np.float64 too) into float32 on a kernel's first launch, as its types are fixed
+    then; numpy scalars of other types and buffers pass unchanged."""
+    import enum
+    import pyopencl as cl
+
+    class Small(enum.IntEnum):
+        SEVEN = 7
+
+    dev = bvhcl.get_device()
+    src = "kernel void f(global float *o, float x, uint n) { o[0] = x; o[1] = (float)n; }"
+    for x, n in ((2.5, 3), (np.float64(2.5), Small.SEVEN), (np.float32(2.5), np.uint32(3)),
+                 (2.5, True), (2.5, np.bool_(True)), (2.5, 2**32 - 1)):
+        k = cl.Program(dev.context, src).build().f        # fresh: the first launch
+        buf = dev.to_device(np.zeros(2, np.float32))
+        dev.run(k, 1, buf, x, n, local=1)
+        assert dev.read(buf, np.float32, 2).tolist() == [float(x), float(np.float32(int(n)))]

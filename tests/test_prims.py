@@ -170,3 +170,11 @@ def test_radix_sort_10m(device):
     keys = np.random.default_rng(10).integers(0, 2**30, 10_000_000).astype(np.uint32)
     got_k, got_v = _sort(device, keys, key_bits=30)
     _check_sorted(keys, got_k, got_v, 30)
+
+
+def test_radix_sort_of_no_key_bits_keeps_the_order(device):
+    keys = np.array([5, 3, 9, 1], np.uint32)
+    ko, vo = prims.radix_sort(device, device.to_device(keys),
+                              device.to_device(np.arange(4, dtype=np.uint32)), 4, key_bits=0)
+    assert (device.read(vo, np.uint32, 4) == np.arange(4)).all()
+    assert (device.read(ko, np.uint32, 4) == keys).all()
