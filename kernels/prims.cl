@@ -129,13 +129,8 @@ kernel void radix_scatter(global const KEY_T *keys_in, global const uint *vals_i
     }
 }
 
-/* The second half of the MSD-first sort (prims.py radix_sort): after one scatter by
- * the top 8 bits, bucket spread_index(g) of the 256, [offsets[d * nblocks], the next
- * bucket's start), is sorted by its bits below the top digit in `passes` stable LSD passes
- * of `digit_bits` bits (<= LOCAL_DIGIT_BITS), ping-ponging between a and b: the result
- * is in a after an even number of passes, else in b. A bucket (~n / 256 pairs) stays
- * in the core's cache through its passes, which the whole-array passes do not, and
- * wider digits there cost nothing (1.31M pairs: ~35% less than four 8-bit passes). */
+/* The one-work-item sorts of a CPU (prims.py radix_sort): radix_local's buckets and
+ * radix_small's whole small arrays. */
 #define LOCAL_DIGIT_BITS 12
 #define LOCAL_INSERTION 64
 
