@@ -15,7 +15,9 @@ breadth-first emit lays them out).
 TREELET_LEAVES = 7, as Karras & Aila chose; measured on PLOC trees with a C model of
 the pass (one round, SAH against sweep_sah): 5 leaves bunny 1.065 -> 1.046,
 turbine_blade 1.086 -> 1.057; 6 leaves turbine_blade 1.050; 7 leaves 1.040 and 1.046,
-for ~2.4x the work of 6 (the subset split search is ~3^N)."""
+for ~2.4x the work of 6 (the subset split search is ~3^N). Nodes of fewer than
+SMALL_BELOW (64) primitives take SMALL_LEAVES (6): most treelets lie low in the tree,
+where the seventh subtree gains least (numbers below)."""
 from __future__ import annotations
 
 import numpy as np
@@ -23,6 +25,14 @@ import numpy as np
 from .cost import integer_in
 
 TREELET_LEAVES = 7
+# ... and 6 under nodes of fewer than 64 primitives: PLOC's treelet stage 0.56-0.73x the
+# time, SAH against sweep_sah +0.07-0.24% (bunny 1.0399 -> 1.0415, turbine_blade 1.0459
+# -> 1.0483, lucy 1.0242 -> 1.0265, Sponza 0.8336 -> 0.8343; interleaved builds). Also
+# measured: 5 below 16 (0.61-0.68x, turbine_blade 1.0491), 6 below 16 / 32 / 128 / 256
+# (0.87 / 0.76 / 0.67 / 0.65x on the bunny), a third tier of 5 below 8-16 (no clear gain
+# over noise), 6 everywhere (0.65x, turbine_blade 1.0504: past 1.05).
+SMALL_LEAVES = 6
+SMALL_BELOW = 64
 ROUNDS_MAX = 3
 # work-items per work-group of the walk: each has ~2-3 KB of private arrays (the
 # subsets' costs and areas), and PoCL's work-group function keeps those of all its
@@ -68,7 +78,8 @@ def restructure(dev, raw, n_raw: int, leaf_begin: int, leaf_end: int, bottom_up,
     collapse_rule's tuple."""
     if rounds == 0 or n_raw < 3:
         return
-    ks = dev.kernels("treelet.cl", TREELET_LEAVES=TREELET_LEAVES)
+    ks = dev.kernels("treelet.cl", TREELET_LEAVES=TREELET_LEAVES, SMALL_LEAVES=SMALL_LEAVES,
+                     SMALL_BELOW=f"{SMALL_BELOW}u")
     raw_parents = dev.kernels("finalize.cl")["raw_parents"]
     if dev not in _TABLES:
         _TABLES[dev] = tuple(dev.to_device(a) for a in split_table())

@@ -21,6 +21,12 @@
 #if TREELET_LEAVES < 3 || TREELET_LEAVES > 7
 #error "TREELET_LEAVES: 3 to 7 (subset_areas' lanes, the subset masks)"
 #endif
+/* Nodes of fewer than SMALL_BELOW primitives grow treelets of SMALL_LEAVES subtrees
+ * (bvhcl.treelet: the split search is ~3^N, and low in the tree it gains less) */
+#ifndef SMALL_LEAVES
+#define SMALL_LEAVES TREELET_LEAVES
+#define SMALL_BELOW 0u
+#endif
 #define SUBSETS (1u << TREELET_LEAVES)
 #define TREELET_INNER (TREELET_LEAVES - 1)
 #define LOW_BITS 3
@@ -102,13 +108,13 @@ ALWAYS_INLINE void subset_areas(const Part *leaf, uint nl, float area_scale, flo
     }
 }
 
-/* The treelet under p (children c): tries the optimal arrangement; writes it (raw,
- * node_box, meta of its inner nodes, p included) and returns true when it is cheaper
- * than `old`, p's combine of its current children. */
+/* The treelet under p (children c), of up to `cap` subtrees: tries the optimal
+ * arrangement; writes it (raw, node_box, meta of its inner nodes, p included) and
+ * returns true when it is cheaper than `old`, p's combine of its current children. */
 ALWAYS_INLINE bool restructure(uint p, uint2 c, Box old, global uint2 *raw,
                                global Box *node_box, global uint2 *meta, CollapseRule cm,
                                global const uchar *split_pairs,
-                               global const ushort *split_first)
+                               global const ushort *split_first, uint cap)
 {
     Part leaf[TREELET_LEAVES];
     uint inner_id[TREELET_INNER];
@@ -116,7 +122,7 @@ ALWAYS_INLINE bool restructure(uint p, uint2 c, Box old, global uint2 *raw,
     leaf[0] = load_part(c.x, raw, node_box, meta);
     leaf[1] = load_part(c.y, raw, node_box, meta);
     uint nl = 2, ni = 1;
-    while (nl < TREELET_LEAVES) {          /* open the largest inner subtree root */
+    while (nl < cap) {                     /* open the largest inner subtree root */
         int open = -1;
         float open_area = -1.0f;
         for (uint j = 0; j < nl; ++j) {
@@ -244,8 +250,10 @@ kernel void treelet_walk(global uint2 *raw, uint leaf_begin, uint leaf_end,
         uint2 m;
         combine(load_box(node_box, c.x), handoff_load_uint2(meta + c.x),
                 load_box(node_box, c.y), handoff_load_uint2(meta + c.y), cm, &b, &m);
+        uint cap = unpack_count(b.hi.w) < SMALL_BELOW ? SMALL_LEAVES : TREELET_LEAVES;
         bool rebuilt = !(m.y & IS_LEAF) &&
-                       restructure(p, c, b, raw, node_box, meta, cm, split_pairs, split_first);
+                       restructure(p, c, b, raw, node_box, meta, cm, split_pairs, split_first,
+                                   cap);
         if (!rebuilt) store_node(node_box, meta, p, b, m);
         cur = p;
     }

@@ -43,11 +43,16 @@ def _area(lo, hi):
 
 
 class _Model:
-    """The pass in float64 over a raw tree: node -> (lo, hi, count, cost, collapsed)."""
+    """The pass in float64 over a raw tree: node -> (lo, hi, count, cost, collapsed).
+    Treelets of k subtrees, of small_k under nodes of fewer than small_below primitives
+    (bvhcl.treelet's)."""
 
-    def __init__(self, raw, leaf_lo, leaf_hi, ct, ci, leaf_size, max_leaf, k=7):
+    def __init__(self, raw, leaf_lo, leaf_hi, ct, ci, leaf_size, max_leaf,
+                 k=treelet.TREELET_LEAVES, small_k=treelet.SMALL_LEAVES,
+                 small_below=treelet.SMALL_BELOW):
         self.raw = [tuple(int(v) for v in r) for r in raw]
         self.ct, self.ci, self.ls, self.ms, self.k = ct, ci, leaf_size, max_leaf, k
+        self.small_k, self.small_below = small_k, small_below
         self.node = {}
         for i, (x, y) in enumerate(self.raw):
             if x & RAW_LEAF:
@@ -82,7 +87,8 @@ class _Model:
 
     def restructure(self, p, old):
         leaves, inner = list(self.raw[p]), [p]
-        while len(leaves) < self.k:
+        cap = self.small_k if old[2] < self.small_below else self.k
+        while len(leaves) < cap:
             cand = [(j, _area(*self.node[v][:2])) for j, v in enumerate(leaves)
                     if not self.raw[v][0] & RAW_LEAF]
             if not cand:
