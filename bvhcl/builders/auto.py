@@ -10,8 +10,8 @@ acceptable up to ~300k triangles.
 "high" builds two trees and keeps the one of lower SAH: PLOC (with its treelet pass)
 builds faster than sweep SAH and beats its SAH on architectural, CAD and small scenes
 (van_gogh_room 0.807, Sponza 0.834, cad_adis16480 0.925 of sweep SAH's cost; icospheres
-up to 1,280 triangles), but loses by 1-5% on the larger scanned meshes (bunny 1.040,
-turbine_blade 1.046) and on spheres from 5,120 triangles up (builders/ploc.py); the
+up to 1,280 triangles), but loses by 1-5% on the larger scanned meshes (bunny 1.042,
+turbine_blade 1.048) and on spheres from 5,120 triangles up (builders/ploc.py); the
 scene size cannot tell them apart, and either builder alone would be dominated on some
 of them. PLOC is never picked alone: above HIGH_MAX binned SAH has the lower SAH on the
 icosphere curve (47.40 against 49.08 at 327k) and builds faster, and "high" already

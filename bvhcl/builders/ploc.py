@@ -16,13 +16,13 @@ the scanned meshes by 0-1% (lucy 1.070 -> 1.060, turbine_blade 1.087 -> 1.086), 
 time; 4 against 8 raises it by 0.4-3.4%.
 morton_bits (30): the initial order, as for LBVH.
 treelet_rounds (1), 0..3: rounds of treelet restructuring (bvhcl.treelet) over the
-finished tree: the SAH-optimal arrangement of the 7 subtrees under every node the leaf
-collapse keeps inner, kept where it is cheaper. One round against none, SAH against
-sweep_sah (bench/bench_lbvh_ploc.py): bunny 1.065 -> 1.040, armadillo 1.054 -> 1.022,
-lucy 1.060 -> 1.024, turbine_blade 1.086 -> 1.046, Sponza 0.863 -> 0.834, Vianney house
-0.980 -> 0.882, for 1.3-2.2x the build time (one run: bunny 16.1 -> 30.7 ms,
-turbine_blade 41.3 -> 85.7, Sponza 61.9 -> 102.5, engine_2cylinder 38.6 -> 51.8); a
-second round gains another 0.3-0.8%. With the pass the radius matters less on scanned
+finished tree: the SAH-optimal arrangement of the 7 subtrees (6 under nodes of fewer
+than 64 primitives) under every node the leaf collapse keeps inner, kept where it is
+cheaper. One round against none, SAH against sweep_sah (bench/bench_lbvh_ploc.py):
+bunny 1.065 -> 1.042, armadillo 1.054 -> 1.024, lucy 1.060 -> 1.026, turbine_blade
+1.086 -> 1.048, Sponza 0.863 -> 0.834, Vianney house 0.980 -> 0.888, for 1.7-1.9x the
+build time (stop 26: bunny 19.6 -> 34.5 ms, turbine_blade 47.6 -> 83.9, Sponza 57.9
+-> 105.8); a second round gains another 0.3-0.8%. With the pass the radius matters less on scanned
 meshes (bunny: radius 4 gives 1.035, 16 gives 1.040) and still on architectural ones
 (Sponza 0.870 at 4, 0.834 at 16), so radius stays 16. treelet_rounds=0 gives the tree
 without the pass (PLOC's merges and its sweep SAH top) and the faster build.
