@@ -89,7 +89,8 @@ ALWAYS_INLINE void subset_areas(const Part *leaf, uint nl, float area_scale, flo
     uint hcnt = 0;
     Box hacc[HIGH_SETS];
     uint hc[HIGH_SETS];
-    for (uint b = 0; b < HIGH_SETS; ++b) {
+    uint high_sets = nl > LOW_BITS ? 1u << (nl - LOW_BITS) : 1u;   /* the rest: never read */
+    for (uint b = 0; b < high_sets; ++b) {
         if (b) {
             uint j = LOW_BITS + lowest_bit(b);
             high = box_union(hacc[b & (b - 1u)], part[j]);
