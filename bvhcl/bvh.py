@@ -17,7 +17,7 @@ from . import traverse
 from .builders import LeafPolicy, get_builder
 from .builders.auto import candidates as auto_candidates
 from .cost import CostModel, sah_cost
-from .device import Timer, get_device
+from .device import PendingTimings, Timer, get_device
 from .finalize import NODE_DTYPE, finalize
 from .geometry import (mesh_tri_scale, too_small_to_hit, tri8_bytes, tri_scale, upload,
                        warn_lost_faces, warn_too_small)
@@ -52,7 +52,7 @@ class BVH(DeviceSyncedNodes):
         self.options = dict(options)
         self.cost = cost
         self.policy = policy
-        self.timings = dict(timings or {})
+        self.timings = timings
         self.compile_seconds = compile_seconds
         self._device = device
         self._buffers = buffers      # (nodes, tri8 triangles, prim_ids) on self._device
@@ -591,10 +591,8 @@ def build(mesh, method: str = "binned_sah", leaf_size: int = 4, device=None, *,
         return build(mesh, DEPTH_FALLBACK, leaf_size, dev, max_leaf_size=max_leaf_size,
                      traversal_cost=traversal_cost, intersection_cost=intersection_cost)
     wall = time.perf_counter() - wall0
-    timings = timer.seconds()
-    timings["total"] = sum(timings.values())
     compile_s = dev.compile_seconds - compile0
-    timings["wall"] = wall - compile_s
+    timings = PendingTimings(timer, wall=wall - compile_s)
     bvh = BVH(mesh, np.empty(fin.n_nodes, NODE_DTYPE), fin.prim_ids, fin.depth, method, opts,
               cost, policy, timings, compile_s, dev, (fin.nodes_buf, fin.tris_buf, fin.prims_buf),
               fin.tri_scale)

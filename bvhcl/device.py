@@ -199,6 +199,22 @@ class Timer:
         return out
 
 
+class PendingTimings:
+    """A build's timings, read from its profiling events when first asked for (~5 us an
+    event: 40-70 us of a small build's ~500, which a build nobody times need not
+    wait for): Timer.seconds(), then "total" (their sum) when asked, then `extra`."""
+
+    def __init__(self, timer: Timer, total: bool = True, **extra):
+        self.timer, self.total, self.extra = timer, total, extra
+
+    def resolve(self) -> dict:
+        out = self.timer.seconds()
+        if self.total:
+            out["total"] = sum(out.values())
+        out.update(self.extra)
+        return out
+
+
 class Device:
     """One OpenCL device with its context, in-order profiling queue and program cache."""
 

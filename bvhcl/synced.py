@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pyopencl as cl
 
-from .device import get_device
+from .device import PendingTimings, get_device
 from .geometry import count_too_small, tri_blocks, warn_lost_faces, warn_too_small
 
 
@@ -33,6 +33,18 @@ class DeviceSyncedNodes:
     @nodes.setter
     def nodes(self, value):
         self._nodes, self._nodes_stale = value, False
+
+    @property
+    def timings(self) -> dict:
+        """Per-stage device seconds of the build (compile excluded), read from its
+        profiling events on first access (device.PendingTimings)."""
+        if isinstance(self._timings, PendingTimings):
+            self._timings = self._timings.resolve()
+        return self._timings
+
+    @timings.setter
+    def timings(self, value):
+        self._timings = value if isinstance(value, PendingTimings) else dict(value or {})
 
     @property
     def n_nodes(self) -> int:

@@ -21,7 +21,7 @@ import pyopencl as cl
 
 from .builders import LeafPolicy
 from .cost import CostModel, box_areas
-from .device import Timer, get_device
+from .device import PendingTimings, Timer, get_device
 from .geometry import tri8_bytes, tri_scale
 from .mesh import Mesh, as_path
 from .synced import DeviceSyncedNodes
@@ -116,7 +116,7 @@ def collapse(bvh, width: int = 8, method: str = "sah", device=None) -> "WideBVH"
         fr.reverse()
         levels += 1
     nodes = dev.read(wide, dt, base)
-    timings = timer.seconds()
+    timings = PendingTimings(timer, total=False)
     out = WideBVH(bvh.mesh, nodes, bvh.prim_ids, W, levels - 1, method, bvh.method, bvh.cost,
                   bvh.policy, timings=timings, device=dev, buffers=(wide, tb, pb),
                   tri_scale=bvh.tri_scale)
@@ -147,7 +147,7 @@ class WideBVH(DeviceSyncedNodes):
         self.source_method = source_method
         self.cost = cost
         self.policy = policy
-        self.timings = dict(timings or {})
+        self.timings = timings
         self.compile_seconds = 0.0
         self.last_kernel_seconds = 0.0   # device time of the latest query's trace kernel
         self._device = device

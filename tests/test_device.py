@@ -133,12 +133,17 @@ def test_kernel_objects_cached():
 
 
 def test_timings_and_compile_apart():
+    """timings are read from the build's profiling events on first access (the same
+    dict every time after), stages first, then total and wall; a collapse's too."""
     bvh = bvhcl.build(scenes.icosphere(3), method="midpoint")
     t = bvh.timings
-    assert {"bounds", "finalize", "total"} <= set(t)
+    assert {"bounds", "finalize", "total", "wall"} <= set(t) and list(t)[-2:] == ["total", "wall"]
     assert all(v >= 0 for v in t.values())
     assert t["total"] == pytest.approx(sum(v for k, v in t.items() if k not in ("total", "wall")))
+    assert bvh.timings is t
     assert bvh.compile_seconds >= 0
+    wide = bvh.collapse(8)
+    assert set(wide.timings) == {"collapse"} and wide.timings["collapse"] > 0
 
 
 def test_pocl_binary_cache_reused_across_processes(tmp_path):
