@@ -192,16 +192,14 @@ class DynamicBVH:
         # rejected frame, bad vertices say, left a rebuild marked forced)
         action, forced, eager = self._choose()
         if action == "rebuild":
-            from .refit import (_check_unlisted_unmoved, _unique_faces, _vertex_use,
-                                _with_vertices, check_vertices)
+            from .refit import _vertex_use, _with_vertices, check_vertices, listed_faces
             mesh = self.bvh.mesh
             v32 = check_vertices(mesh, vertices)
             refitted = None
             if faces_changed is not None:   # a refit checks this; a rebuild alone would not
                 if self._valence is None:
                     self._valence = _vertex_use(mesh)[0]       # the faces never change
-                _check_unlisted_unmoved(self._valence, mesh, v32,
-                                        _unique_faces(faces_changed, mesh.n_faces))
+                listed_faces(self._valence, mesh, v32, faces_changed)
             if self.policy == "auto" and self._since_build and not forced:
                 # refit first: its SAH against the fresh build's measures the degradation,
                 # and the better of the two trees goes on (KEEP_MARGIN)

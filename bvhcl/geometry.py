@@ -234,14 +234,20 @@ def lost_counter(dev: Device):
     return dev.to_device(np.array([0, 0xFFFFFFFF], np.uint32))
 
 
-def count_too_small(dev: Device, tri8, n: int, timer: Timer) -> tuple[int, int]:
-    """(how many, the first's leaf position) of tri8's triangles too_small_to_hit finds
-    in tri8's units: one launch and an 8-byte read (a refitted tree's triangles)."""
+def _count_lost(dev: Device, kernel: str, tri8, n: int, args: tuple, timer) -> tuple[int, int]:
+    """One launch of a geometry.cl kernel that counts lost faces over tri8's blocks of 8
+    (args between n and the counter), then the 8-byte read of (count, first)."""
     out = lost_counter(dev)
-    dev.run(dev.kernels("geometry.cl")["count_too_small"], (n + 7) // 8, tri8, n, out,
+    dev.run(dev.kernels("geometry.cl")[kernel], (n + 7) // 8, tri8, n, *args, out,
             timer=timer, stage="finalize")
     count, first = dev.read(out, np.uint32, 2)
     return int(count), int(first)
+
+
+def count_too_small(dev: Device, tri8, n: int, timer: Timer) -> tuple[int, int]:
+    """(how many, the first's leaf position) of tri8's triangles too_small_to_hit finds
+    in tri8's units: one launch and an 8-byte read (a refitted tree's triangles)."""
+    return _count_lost(dev, "count_too_small", tri8, n, (), timer)
 
 
 def mesh_tri_scale(mesh: Mesh) -> float:
@@ -276,11 +282,7 @@ def scale_triangles(dev: Device, tri8, n: int, s: float, timer: Timer) -> tuple[
     """tri8 (n triangles) times s (!= 1), in place; returns count_too_small's pair for
     the new units, counted in the same pass with each face's edges judged as given (an
     edge that vanished in the new units was lost too)."""
-    out = lost_counter(dev)
-    dev.run(dev.kernels("geometry.cl")["scale_triangles"], (n + 7) // 8, tri8, n, float(s),
-            out, timer=timer, stage="finalize")
-    count, first = dev.read(out, np.uint32, 2)
-    return int(count), int(first)
+    return _count_lost(dev, "scale_triangles", tri8, n, (float(s),), timer)
 
 
 def gather_triangles(dev: Device, geom: Geometry, prim_order, timer: Timer, boxes=None,

@@ -187,17 +187,18 @@ def is_real_dtype(dtype) -> bool:
     return np.dtype(dtype).kind in "fiu"
 
 
-def _as_array(name: str, x) -> np.ndarray:
+def as_array(name: str, x, problem: str = "not a numeric array") -> np.ndarray:
+    """np.asarray(x); what numpy cannot make an array of (ragged nested lists and the
+    like) is a ValueError naming `name` and the problem."""
     try:
         return np.asarray(x)
-    except ValueError:                       # a ragged nested list
-        raise ValueError(f"{name}: a ragged nested list, not an array of shape "
-                         f"({'V' if name == 'vertices' else 'F'}, 3)") from None
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{name}: {problem} ({e})") from None
 
 
 def _validate(vertices, faces):
-    v = _as_array("vertices", vertices)
-    f = _as_array("faces", faces)
+    v = as_array("vertices", vertices, "a ragged nested list, not an array of shape (V, 3)")
+    f = as_array("faces", faces, "a ragged nested list, not an array of shape (F, 3)")
     if not is_real_dtype(v.dtype):
         raise ValueError(f"vertices: expected a float array, got dtype {v.dtype}")
     # empty: [], (0,) or (0, k); (3, 0) is three vertices without coordinates

@@ -244,6 +244,14 @@ def _check_unlisted_unmoved(valence, mesh: Mesh, v32: np.ndarray, listed) -> Non
                      "changed=None")
 
 
+def listed_faces(valence, mesh: Mesh, v32: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The distinct faces of a checked changed= (check_changed), after
+    _check_unlisted_unmoved: every face with a moved vertex must be among them."""
+    listed = _unique_faces(faces, mesh.n_faces)
+    _check_unlisted_unmoved(valence, mesh, v32, listed)
+    return listed
+
+
 def check_changed(changed, n_faces: int) -> np.ndarray:
     """Face indices from a list of indices or a bool mask over faces (ValueError else)."""
     c = np.asarray(changed)
@@ -313,8 +321,7 @@ def refit(bvh, vertices, changed=None):
     if faces_changed is None and _same_positions(v32, mesh.vertices):
         return bvh                                  # identical frame: one compare, no kernels
     if faces_changed is not None:       # on the walk's path too: one rule for changed=
-        faces_changed = _unique_faces(faces_changed, F)
-        _check_unlisted_unmoved(st.valence, mesh, v32, faces_changed)
+        faces_changed = listed_faces(st.valence, mesh, v32, faces_changed)
     partial = faces_changed is not None and len(faces_changed) <= WALK_ABOVE * F
     bvh.sah_at_build                                # pin the build-time SAH before boxes move
     t0 = time.perf_counter()
@@ -451,8 +458,7 @@ def refit_wide(wide, vertices, changed=None):
         wide._refit_state = st
     v32 = check_vertices(mesh, vertices, st.used)
     if faces_changed is not None:
-        faces_changed = _unique_faces(faces_changed, F)
-        _check_unlisted_unmoved(st.valence, mesh, v32, faces_changed)
+        faces_changed = listed_faces(st.valence, mesh, v32, faces_changed)
     t0 = time.perf_counter()
     dev, bufs = wide._device_buffers()
     tris_buf = _own_tris(wide, st, dev, bufs)

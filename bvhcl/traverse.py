@@ -7,7 +7,7 @@ import numpy as np
 
 from .cost import real_number
 from .device import Device
-from .mesh import is_real_dtype
+from .mesh import as_array, is_real_dtype
 
 STACK_SIZES = (32, 64, 128, 256)   # few sizes: each one is a separate compiled program
 MAX_DEPTH = STACK_SIZES[-1] - 1    # the deepest tree traversal takes (stack_size)
@@ -40,8 +40,8 @@ def check_rays(origins, directions, tmin, tmax, finite=True):
     NaN / Inf check of origins and directions to the caller: the trace kernels flag such
     rays themselves (raise_bad_rays), which saves a host pass over the rays (~0.4 ms per
     262k)."""
-    o = _as_array("origins", origins)
-    d = _as_array("directions", directions)
+    o = as_array("origins", origins)
+    d = as_array("directions", directions)
     for name, a in (("origins", o), ("directions", d)):
         if not is_real_dtype(a.dtype):
             raise ValueError(f"{name}: expected a float array, got dtype {a.dtype}")
@@ -65,7 +65,7 @@ def check_rays(origins, directions, tmin, tmax, finite=True):
     for name, lim in (("tmin", tmin), ("tmax", tmax)):
         if isinstance(lim, int) and not isinstance(lim, bool):
             lim = real_number(name, lim)      # beyond int64 numpy would make an object
-        a = _as_array(name, lim)
+        a = as_array(name, lim)
         if not is_real_dtype(a.dtype):
             raise ValueError(f"{name}: expected a real number or array, got "
                              f"{f'dtype {a.dtype}' if a.ndim else repr(lim)}")
@@ -113,13 +113,6 @@ def raise_bad_rays(o, d):
         idx = np.flatnonzero(~np.isfinite(a).all(axis=1))
         raise ValueError(f"{name}: {len(idx)} rays have NaN or Inf (or overflow float32); "
                          f"first is ray {idx[0]} {a[idx[0]].tolist()}")
-
-
-def _as_array(name, x) -> np.ndarray:
-    try:
-        return np.asarray(x)
-    except (ValueError, TypeError) as e:    # ragged nested lists and the like
-        raise ValueError(f"{name}: not a numeric array ({e})") from None
 
 
 def query_defines(any_hit: bool, want_uv: bool, count_steps: bool, tri_scale: float = 1.0,
