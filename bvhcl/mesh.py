@@ -45,12 +45,17 @@ class Mesh:
 
     @classmethod
     def load(cls, path) -> "Mesh":
-        """Anything trimesh loads; scenes are flattened into one mesh (transforms applied)."""
+        """Anything trimesh loads; scenes are flattened into one mesh (transforms applied).
+        Files cut short or malformed in ways trimesh reads without an error (bvhcl.mesh_file:
+        OBJ faces with index 0 or under 3 corners, ASCII PLY and STL cut short) raise
+        ValueError naming the line or the count."""
         import trimesh
+        from . import mesh_file
         path = as_path(path, "mesh file")
         if not path.is_file():
             what = "is a directory, not a mesh file" if path.is_dir() else "does not exist"
             raise ValueError(f"mesh file {str(path)!r} {what}")
+        mesh_file.check_before(path)     # what trimesh would read leniently
         try:
             tm = trimesh.load(str(path), force="mesh", process=False)
         except Exception as e:  # trimesh raises many types for broken files
@@ -67,14 +72,17 @@ class Mesh:
             if first is not last:
                 why += f"; first tried: {type(first).__name__}: {first}"
             raise ValueError(f"mesh file {str(path)!r} could not be read ({why})") from None
-        if not hasattr(tm, "faces") or len(getattr(tm, "faces", [])) == 0:
+        n_vertices, n_faces = (0 if getattr(tm, k, None) is None else len(getattr(tm, k))
+                               for k in ("vertices", "faces"))
+        mesh_file.check_after(path, n_vertices, n_faces)
+        if n_faces == 0:
             size = path.stat().st_size
             if size:
                 # garbage read as OBJ, an STL cut short after its header: an empty mesh,
                 # which bvhcl builds and traces, but most likely not what was meant
                 warnings.warn(f"mesh file {str(path)!r}: no triangles read from {size} bytes",
                               UserWarning, stacklevel=2)
-            if getattr(tm, "vertices", None) is None or len(tm.vertices) == 0:
+            if n_vertices == 0:
                 return cls(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32))
         return cls.from_trimesh(tm)
 

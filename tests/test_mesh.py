@@ -189,3 +189,67 @@ def test_mesh_arrays_are_read_only():
     bvh.refit(bvh.mesh.vertices * 2)
     with pytest.raises(ValueError, match="read-only"):
         bvh.mesh.vertices[0] = 0
+
+
+VERTS = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\n"
+
+
+@pytest.mark.parametrize("text, match", [
+    (VERTS + "f 1 2 3\nf 2 3", r"line 6: 'f 2 3' is a face with fewer than 3 corners"),
+    (VERTS + "f 1 2\nf 1 2 3\n", r"line 5: 'f 1 2' is a face with fewer than 3"),
+    (VERTS + "f 0 1 2\n", r"line 5: 'f 0 1 2' uses vertex index 0"),
+    (VERTS + "f 1 2 3\n  f 1/1 -0/1 3/1\n", r"line 6: 'f 1/1 -0/1 3/1' uses vertex index 0"),
+    ("v 0 0 0\nv 1 0 0\nv 0 1", r"line 3: 'v 0 1' is a vertex with fewer than 3"),
+    (VERTS + "vt 0 0\nvn 0 0 1\nf 1/1/1 2//1 3/1/1\n", r"line 7: .* mixes corner forms"),
+])
+def test_malformed_obj_is_refused_with_its_line(tmp_path, text, match):
+    """trimesh dropped a face cut short and wired index 0 to another vertex, silently."""
+    p = tmp_path / "bad.obj"
+    p.write_text(text)
+    with pytest.raises(ValueError, match=match):
+        bvhcl.Mesh.load(p)
+
+
+@pytest.mark.parametrize("text, faces", [
+    (VERTS + "f -1 -2 -3\n", [[3, 2, 1]]),                     # relative indices
+    (VERTS + "f 1 2 3 4\n", [[0, 1, 2], [2, 3, 0]]),            # a quad, cut in two
+    (VERTS + "vt 0 0\nvn 0 0 1\nf 1/1/1 2/1/1 3/1/1\nf 1//1 2//1 4//1\n",
+     [[0, 1, 2], [0, 1, 3]]),
+    ("# c\r\n" + VERTS.replace("\n", "\r\n") + "f 1 2 3\r\n", [[0, 1, 2]]),
+    ("v 0 0 0 1\nv 1 0 0 1 0 0\nv 0 1 0\nf 1 2 3\n", [[0, 1, 2]]),   # w, colours
+    (VERTS + "f 1 2 3\nf 2 3 4", [[0, 1, 2], [1, 2, 3]]),     # no final newline
+])
+def test_well_formed_obj_variants_load(tmp_path, text, faces):
+    p = tmp_path / "ok.obj"
+    p.write_text(text)
+    m = bvhcl.Mesh.load(p)
+    got = m.vertices[m.faces].tolist()
+    V4 = [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]
+    assert got == [[V4[i] for i in f] for f in faces]
+
+
+def test_text_ply_and_stl_cut_short_are_refused(tmp_path):
+    """trimesh read a text PLY up to the cut (the bunny cut at 90%: 54921 of 69451
+    faces) and a text STL cut short as no triangles, with only a warning."""
+    import trimesh
+    tm = trimesh.creation.icosphere(2)
+    ply = trimesh.exchange.ply.export_ply(tm, encoding="ascii")
+    stl = trimesh.exchange.stl.export_stl_ascii(tm).encode()
+    for name, data, whole, match in (
+            ("a.ply", ply, len(tm.faces), r"declares 320 face elements, \d+ were read"),
+            ("b.ply", ply, len(tm.faces), r"declares 162 vertex elements, \d+ were read"),
+            ("c.stl", stl, len(tm.faces), r"text STL without its closing 'endsolid'")):
+        p = tmp_path / name
+        p.write_bytes(data)
+        assert bvhcl.Mesh.load(p).n_faces == whole
+        # b.ply: cut after a whole line of vertices (inside a line trimesh errs itself)
+        cut = len(data) - 40 if name != "b.ply" else \
+            data.index(b"\n", data.index(b"end_header") + 400) + 1
+        p.write_bytes(data[:cut])
+        with pytest.raises(ValueError, match=match):
+            bvhcl.Mesh.load(p)
+    # a binary STL whose 80-byte header starts with "solid" is not taken for text
+    binary = trimesh.exchange.stl.export_stl(tm)
+    p = tmp_path / "d.stl"
+    p.write_bytes(b"solid" + binary[5:])
+    assert bvhcl.Mesh.load(p).n_faces == len(tm.faces)
