@@ -347,7 +347,12 @@ def morton_codes(dev: Device, geom: Geometry, bits: int, timer: Timer, stage: st
     ks = dev.kernels("geometry.cl", MORTON_BITS=bits)
     codes = dev.empty((8 if bits > 32 else 4) * n)
     ids = dev.empty(4 * n)
-    lo = np.array([cb["lo"][0], cb["lo"][1], cb["lo"][2], 0], np.float32)
+    # half units, 0.5 (c - lo) * 2 row: a centroid extent past FLT_MAX (a scene from -3e38
+    # to 3e38) made c - lo inf and the codes of the far half all max_q (LBVH's SAH 1.11x
+    # its tree of the same scene scaled down). Halving is exact: the same codes wherever
+    # c - lo was finite, short of subnormal values and rows past FLT_MAX / 2.
+    lo = 0.5 * np.array([cb["lo"][0], cb["lo"][1], cb["lo"][2], 0], np.float32)
+    rows = np.minimum(2.0 * rows.astype(np.float64), FLT_MAX).astype(np.float32)
     # float4 arguments as numpy scalars of pyopencl's float4 type: its invoker packs those
     # directly (arrays took the slow path, ~60 us a launch)
     lo, r0, r1, r2 = (np.ascontiguousarray(v, np.float32).view(cltypes.float4)[0]

@@ -296,8 +296,10 @@ inline void sah_top(uint m, global const uint *cl_node, global const Box *cl_box
                     global Box *td_box, global uint2 *td_meta, CollapseRule cm)
 {
     for (uint a = 0; a < 3; ++a) {
+        /* by box centre, halves summed: lo + hi is inf past FLT_MAX, which tied them */
         for (uint c = 0; c < m; ++c)
-            keys[c] = ((ulong)float_to_ordered(axis_of(cl_box[c].lo + cl_box[c].hi, a)) << 32) | c;
+            keys[c] = ((ulong)float_to_ordered(axis_of(0.5f * cl_box[c].lo + 0.5f * cl_box[c].hi,
+                                                       a)) << 32) | c;
         global const ulong *sorted = sort_keys_global(keys, ktmp, m);
         for (uint k = 0; k < m; ++k) idx[a * m + k] = (uint)sorted[k];
     }

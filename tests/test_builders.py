@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import bvhcl
-from bvhcl import scenes
+from bvhcl import rays, scenes
 
 from helpers import check_build, real_mesh_path
 
@@ -286,3 +286,28 @@ def test_scenes_near_the_float_range_end_build_good_trees(method, z):
     far.validate()
     assert np.isfinite(far.nodes["lo"]).all() and np.isfinite(far.nodes["hi"]).all()
     assert far.stats()["sah"] <= 1.06 * here.stats()["sah"]
+
+
+@pytest.mark.parametrize("method", bvhcl.methods())
+def test_scenes_wider_than_the_float_range_build_the_trees_they_would_small(method):
+    """Seven spheres from x = -2.8e38 to +2.8e38: the scene's extent is past FLT_MAX, so
+    c - lo and lo + hi overflowed in the builders (binned SAH's bins, Morton codes, PLOC's
+    top sort key; now in half units). Binned SAH's tree had SAH 270 against 14, LBVH's
+    1.11x. The scene is the small one scaled by 2^126, exactly, so the trees must be the
+    same and the hits of the rays scaled alike too."""
+    s = scenes.icosphere(3)
+    v0 = s.vertices.astype(np.float64) * 0.25
+    v = np.concatenate([v0 + [x, 0, 0] for x in np.linspace(-3, 3, 7)])
+    f = np.concatenate([s.faces + k * len(v0) for k in range(7)])
+    small = bvhcl.build(bvhcl.Mesh(v, f), method=method)
+    wide = bvhcl.build(bvhcl.Mesh(np.ldexp(v, 126), f), method=method)
+    wide.validate()
+    assert np.array_equal(wide.prim_ids, small.prim_ids)
+    for k in ("first", "count"):
+        assert np.array_equal(wide.nodes[k], small.nodes[k])
+    for k in ("lo", "hi"):
+        assert np.array_equal(wide.nodes[k], np.ldexp(small.nodes[k], 126))
+    o, d = rays.random_rays(small.mesh, 2000, seed=3)
+    a, b = small.intersect(o, d), wide.intersect(np.ldexp(o, 126), np.ldexp(d, 126))
+    assert (a.prim >= 0).sum() > 500
+    assert np.array_equal(a.prim, b.prim) and np.array_equal(a.t, b.t)
