@@ -347,17 +347,22 @@ def morton_codes(dev: Device, geom: Geometry, bits: int, timer: Timer, stage: st
     ks = dev.kernels("geometry.cl", MORTON_BITS=bits)
     codes = dev.empty((8 if bits > 32 else 4) * n)
     ids = dev.empty(4 * n)
-    # half units, 0.5 (c - lo) * 2 row: a centroid extent past FLT_MAX (a scene from -3e38
-    # to 3e38) made c - lo inf and the codes of the far half all max_q (LBVH's SAH 1.11x
-    # its tree of the same scene scaled down). Halving is exact: the same codes wherever
-    # c - lo was finite, short of subnormal values and rows past FLT_MAX / 2.
-    lo = 0.5 * np.array([cb["lo"][0], cb["lo"][1], cb["lo"][2], 0], np.float32)
-    rows = np.minimum(2.0 * rows.astype(np.float64), FLT_MAX).astype(np.float32)
+    lo = np.array([cb["lo"][0], cb["lo"][1], cb["lo"][2], 0], np.float32)
+    # a centroid extent past FLT_MAX (a scene from -3e38 to 3e38) makes c - lo inf and
+    # the codes of the far half all max_q (LBVH's SAH 1.11x its tree of the same scene
+    # scaled down): there the kernel works in half units, 0.5 c - 0.5 lo, times 2 row
+    # (exact, and finite)
+    with np.errstate(over="ignore"):
+        wide = bool(np.isinf(cb["hi"][:3] - cb["lo"][:3]).any())
+    unit = 0.5 if wide else 1.0
+    if wide:
+        lo = lo * np.float32(unit)
+        rows = np.minimum(rows.astype(np.float64) / unit, FLT_MAX).astype(np.float32)
     # float4 arguments as numpy scalars of pyopencl's float4 type: its invoker packs those
     # directly (arrays took the slow path, ~60 us a launch)
     lo, r0, r1, r2 = (np.ascontiguousarray(v, np.float32).view(cltypes.float4)[0]
                       for v in (lo, rows[0], rows[1], rows[2]))
     lanes = 4 if bits > 32 else 8    # codes per work-item (kernels/geometry.cl MORTON_LANES)
-    dev.run(ks["morton_codes"], -(-n // lanes), geom.centroids, n, lo, r0, r1, r2, k,
+    dev.run(ks["morton_codes"], -(-n // lanes), geom.centroids, n, unit, lo, r0, r1, r2, k,
             *[np.uint64(q) for q in max_q], codes, ids, timer=timer, stage=stage)
     return codes, ids

@@ -1,7 +1,7 @@
 /* Binned SAH, built level by level (large nodes) and then one subtree per work-item
  * (small nodes). BINS bins per axis over the node's centroid bounds; bin k holds the
- * centroids c with (int)((c - lo) * scale) == k, clamped to [0, BINS - 1] (computed in
- * half units: axis_scale).
+ * centroids c with (int)((c - lo) * scale) == k, clamped to [0, BINS - 1] (in half
+ * units where the extent overflows: axis_scale).
  *
  * Primitive records are moved by every partition, so each pass streams through
  * contiguous memory instead of gathering boxes at random. A record is the primitive's
@@ -41,19 +41,20 @@
 #define EXACT_BUDGET 3 /* exact splits per subtree: at most this many times its primitives */
 #endif
 
-/* Bins are computed in half units, (0.5 c - 0.5 lo) * scale with the scale of the half
- * extent: a centroid extent past FLT_MAX (a scene from -3e38 to 3e38) is inf in full
- * units, which skipped the axis (such a scene's tree had SAH 270 against sweep SAH's
- * 14). Halving is exact, so every bin is the one (c - lo) * scale gave wherever that was
- * finite, short of subnormal values. */
+/* Zero (skipped) for an axis without extent or one too thin to divide. Where the
+ * extent overflows (a scene from -3e38 to 3e38: inf, which skipped the axis; such a
+ * scene's tree had SAH 270 against sweep SAH's 14) the scale of the half extent,
+ * negated: bin_of and bins_of then work in half units, (0.5 lo - 0.5 c) * scale, which
+ * are finite there. Elsewhere the bins are those of (c - lo) * scale as before. */
 inline float4 axis_scale(Box cb, uint nbins)
 {
-    /* Zero (skipped) for an axis without extent or one too thin to divide. */
-    float4 ext = 0.5f * cb.hi - 0.5f * cb.lo;
+    float4 ext = cb.hi - cb.lo;
     float4 s = (float)nbins * (1.0f - 1.0e-6f) / ext;
-    return (float4)(ext.x > 0.0f && s.x < INFINITY ? s.x : 0.0f,
-                    ext.y > 0.0f && s.y < INFINITY ? s.y : 0.0f,
-                    ext.z > 0.0f && s.z < INFINITY ? s.z : 0.0f, 0.0f);
+    float4 h = -(float)nbins * (1.0f - 1.0e-6f) / (0.5f * cb.hi - 0.5f * cb.lo);
+    return (float4)(ext.x == INFINITY ? h.x : (ext.x > 0.0f && s.x < INFINITY ? s.x : 0.0f),
+                    ext.y == INFINITY ? h.y : (ext.y > 0.0f && s.y < INFINITY ? s.y : 0.0f),
+                    ext.z == INFINITY ? h.z : (ext.z > 0.0f && s.z < INFINITY ? s.z : 0.0f),
+                    0.0f);
 }
 
 /* Halves first: lo + hi overflows past FLT_MAX / 2 (then every centre is inf and the
@@ -67,7 +68,7 @@ inline uint rec_id(Box b) { return as_uint(b.lo.w) & ~ID_TAG; }
 
 inline uint bin_of(float c, float lo, float scale, uint nbins)
 {
-    int k = (int)((0.5f * c - 0.5f * lo) * scale);
+    int k = (int)((scale < 0.0f ? 0.5f * lo - 0.5f * c : c - lo) * scale);
     return (uint)(k < 0 ? 0 : (k > (int)nbins - 1 ? (int)nbins - 1 : k));
 }
 
@@ -78,7 +79,7 @@ inline uint bin_of(float c, float lo, float scale, uint nbins)
  * arise on axes whose scale is 0 and that the split search skips). */
 inline uint4 bins_of(float4 c, float4 lo, float4 scale, uint nbins)
 {
-    int4 k = convert_int4((0.5f * c - 0.5f * lo) * scale);
+    int4 k = convert_int4((scale < (float4)(0.0f) ? 0.5f * lo - 0.5f * c : c - lo) * scale);
     k = k < (int4)(0) ? (int4)(0) : k;
     k = k > (int4)((int)nbins - 1) ? (int4)((int)nbins - 1) : k;
     return as_uint4(k) + (uint4)(0, nbins, 2 * nbins, 0);

@@ -208,4 +208,30 @@ inline float axis_of(float4 v, uint axis)
     return axis == 0 ? v.x : (axis == 1 ? v.y : v.z);
 }
 
+/* The axis of a node's longest centroid extent and that extent (0: all centroids
+ * coincide), from the presorted lists (each axis's first and last entries in
+ * [b, e)): midpoint.cl and sweep_sah.cl. Where an extent overflows (a scene from -3e38
+ * to 3e38) all three compare in half units, where they are finite: in full units they
+ * were all inf and the first axis won. Ties: the first axis. */
+inline uint longest_centroid_axis(global const float4 *centroids, global const uint *order,
+                                  uint n, uint b, uint e, float *ext_out)
+{
+    float lo[3], hi[3], ext[3];
+    bool wide = false;
+    for (uint a = 0; a < 3; ++a) {
+        lo[a] = axis_of(centroids[order[a * n + b]], a);
+        hi[a] = axis_of(centroids[order[a * n + e - 1]], a);
+        ext[a] = hi[a] - lo[a];
+        wide |= ext[a] == INFINITY;
+    }
+    uint best = 0;
+    float best_ext = -1.0f;
+    for (uint a = 0; a < 3; ++a) {
+        float x = wide ? 0.5f * hi[a] - 0.5f * lo[a] : ext[a];
+        if (x > best_ext) { best_ext = x; best = a; }
+    }
+    *ext_out = best_ext;
+    return best;
+}
+
 #endif

@@ -291,12 +291,13 @@ inline codeL_t morton_quantise(floatL_t dx, floatL_t dy, floatL_t dz, float4 row
     return v < (codeL_t)(max_q) ? v : (codeL_t)(max_q);
 }
 
-/* n_axes live axes (0..3); max_q0..2: the largest quantised value per row; half_lo and
- * the rows in half units (0.5 lo, 2 row). For 2 live
+/* n_axes live axes (0..3); max_q0..2: the largest quantised value per row; unit 1, or
+ * 0.5 where the centroid extent overflows (bvhcl.geometry.morton_codes: lo and the rows
+ * are then in half units). For 2 live
  * axes row 0 has one bit fewer than row 1 when the total is odd (63 = 31 + 32).
  * Launched over ceil(n / MORTON_LANES) work-items; the last one takes the tail
  * through private copies. */
-kernel void morton_codes(global const float4 *centroids, uint n, float4 half_lo, float4 row0,
+kernel void morton_codes(global const float4 *centroids, uint n, float unit, float4 lo, float4 row0,
                          float4 row1, float4 row2, uint n_axes, ulong max_q0, ulong max_q1,
                          ulong max_q2, global morton_t *codes, global uint *ids)
 {
@@ -313,10 +314,9 @@ kernel void morton_codes(global const float4 *centroids, uint n, float4 half_lo,
         for (uint k = 0; k < count; ++k) vstore4(centroids[i0 + k], k, tail);
         for (uint k = 0; k < MORTON_LANES / 2; ++k) c[k] = vload8(k, tail);
     }
-    /* in half units (bvhcl.geometry.morton_codes): c - lo is inf past FLT_MAX */
-    floatL_t dx = 0.5f * CENTROID_LANES(c, s04) - half_lo.x;
-    floatL_t dy = 0.5f * CENTROID_LANES(c, s15) - half_lo.y;
-    floatL_t dz = 0.5f * CENTROID_LANES(c, s26) - half_lo.z;
+    floatL_t dx = unit * CENTROID_LANES(c, s04) - lo.x;
+    floatL_t dy = unit * CENTROID_LANES(c, s15) - lo.y;
+    floatL_t dz = unit * CENTROID_LANES(c, s26) - lo.z;
     codeL_t q0 = morton_quantise(dx, dy, dz, row0, max_q0);
     codeL_t q1 = morton_quantise(dx, dy, dz, row1, max_q1);
     codeL_t q2 = morton_quantise(dx, dy, dz, row2, max_q2);

@@ -17,12 +17,8 @@ kernel void midpoint_choose(global const uint *f_begin, global const uint *f_end
         split_axis[i] = SPLIT_LEAF;
         return;
     }
-    uint best = 0;
-    float best_ext = -1.0f;
-    for (uint a = 0; a < 3; ++a) {
-        float ext = axis_of(centroids[order[a * n + e - 1]], a) - axis_of(centroids[order[a * n + b]], a);
-        if (ext > best_ext) { best_ext = ext; best = a; }
-    }
-    split_axis[i] = best;   /* identical centroids: extent 0, still a median split */
+    float ext;
+    split_axis[i] = longest_centroid_axis(centroids, order, n, b, e, &ext);
+    /* identical centroids: extent 0, still a median split */
     split_pos[i] = b + cnt / 2;
 }

@@ -64,13 +64,8 @@ kernel void sweep_choose(uint nf, global const uint *f_begin, global const uint 
     uint b = f_begin[i], e = f_end[i];
     uint cnt = e - b;
     if (cnt <= leaf_size) { split_axis[i] = SPLIT_LEAF; return; }
-    /* Centroid extents from the first and last entries of each sorted list. */
-    uint longest = 0;
-    float ext_max = -1.0f;
-    for (uint a = 0; a < 3; ++a) {
-        float ext = axis_of(centroids[order[a * n + e - 1]], a) - axis_of(centroids[order[a * n + b]], a);
-        if (ext > ext_max) { ext_max = ext; longest = a; }
-    }
+    float ext_max;
+    uint longest = longest_centroid_axis(centroids, order, n, b, e, &ext_max);
     if (!(ext_max > 0.0f) || force_median) {
         /* All centroids coincide (or the depth guard fired): object median, as binned
          * SAH does (no centroid split exists there). */

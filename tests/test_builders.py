@@ -288,17 +288,28 @@ def test_scenes_near_the_float_range_end_build_good_trees(method, z):
     assert far.stats()["sah"] <= 1.06 * here.stats()["sah"]
 
 
-@pytest.mark.parametrize("method", bvhcl.methods())
-def test_scenes_wider_than_the_float_range_build_the_trees_they_would_small(method):
-    """Seven spheres from x = -2.8e38 to +2.8e38: the scene's extent is past FLT_MAX, so
-    c - lo and lo + hi overflowed in the builders (binned SAH's bins, Morton codes, PLOC's
-    top sort key; now in half units). Binned SAH's tree had SAH 270 against 14, LBVH's
-    1.11x. The scene is the small one scaled by 2^126, exactly, so the trees must be the
-    same and the hits of the rays scaled alike too."""
+def _spheres_along_x():
     s = scenes.icosphere(3)
     v0 = s.vertices.astype(np.float64) * 0.25
     v = np.concatenate([v0 + [x, 0, 0] for x in np.linspace(-3, 3, 7)])
-    f = np.concatenate([s.faces + k * len(v0) for k in range(7)])
+    return v, np.concatenate([s.faces + k * len(v0) for k in range(7)])
+
+
+def _soup():
+    tri = np.random.default_rng(11).uniform(-3, 3, (800, 3, 3))
+    return tri.reshape(-1, 3), np.arange(3 * len(tri)).reshape(-1, 3)
+
+
+@pytest.mark.parametrize("method", bvhcl.methods())
+@pytest.mark.parametrize("scene", [_spheres_along_x, _soup])
+def test_scenes_wider_than_the_float_range_build_the_trees_they_would_small(method, scene):
+    """Seven spheres from x = -2.8e38 to +2.8e38, and a soup as wide on every axis: the
+    scene's extent is past FLT_MAX, so c - lo, hi - lo and lo + hi overflowed in the
+    builders (binned SAH's bins, the Morton codes, PLOC's top sort key, midpoint's and
+    sweep SAH's longest axis; now in half units there). Binned SAH's tree had SAH 270
+    against 14, LBVH's 1.11x. The scene is the small one scaled by 2^126, exactly, so
+    the trees must be the same and the hits of the rays scaled alike too."""
+    v, f = scene()
     small = bvhcl.build(bvhcl.Mesh(v, f), method=method)
     wide = bvhcl.build(bvhcl.Mesh(np.ldexp(v, 126), f), method=method)
     wide.validate()
