@@ -48,16 +48,22 @@ class Mesh:
         """Anything trimesh loads; scenes are flattened into one mesh (transforms applied).
         Files cut short or malformed in ways trimesh reads without an error (bvhcl.mesh_file:
         OBJ faces with index 0 or under 3 corners, ASCII PLY and STL cut short) raise
-        ValueError naming the line or the count."""
+        ValueError naming the line or the count; OBJ statements trimesh would skip
+        (indented, or a tab after the keyword) are rewritten for it."""
         import trimesh
         from . import mesh_file
         path = as_path(path, "mesh file")
         if not path.is_file():
             what = "is a directory, not a mesh file" if path.is_dir() else "does not exist"
             raise ValueError(f"mesh file {str(path)!r} {what}")
-        mesh_file.check_before(path)     # what trimesh would read leniently
+        # the path, or an OBJ's text rewritten where trimesh would skip statements
+        src = mesh_file.source(path)
         try:
-            tm = trimesh.load(str(path), force="mesh", process=False)
+            if isinstance(src, str):
+                tm = trimesh.load(src, force="mesh", process=False)
+            else:
+                tm = trimesh.load(src, file_type="obj", force="mesh", process=False,
+                                  resolver=trimesh.resolvers.FilePathResolver(str(path)))
         except Exception as e:  # trimesh raises many types for broken files
             # trimesh tries formats in turn (an STL as binary, then as text, which wants
             # an optional module): the last failure that is not a missing module, and

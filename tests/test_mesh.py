@@ -1,4 +1,6 @@
 """Mesh input forms and validation errors."""
+import pathlib
+
 import numpy as np
 import pytest
 
@@ -55,12 +57,37 @@ def test_broken_and_empty_files(tmp_path):
         assert bvhcl.Mesh.load(tmp_path / "empty.obj").n_faces == 0
 
 
+def obj_reference(text: str):
+    """Triangles of an OBJ text by the book (whitespace-split statements, relative
+    indices counted from the vertices before the face, polygons as fans), each as its
+    sorted corners, sorted: to compare with Mesh.load, whose fans may start elsewhere."""
+    v, tris = [], []
+    for line in text.replace("\\\n", " ").splitlines():
+        t = line.split()
+        if t and t[0] == "v":
+            v.append([float(x) for x in t[1:4]])
+        elif t and t[0] == "f":
+            idx = [int(c.split("/")[0]) for c in t[1:]]
+            idx = [i - 1 if i > 0 else len(v) + i for i in idx]
+            tris += [(idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1)]
+    v = np.asarray(v, np.float32)
+    return sorted(tuple(sorted(map(tuple, v[list(f)].tolist()))) for f in tris)
+
+
+def loaded_triangles(m):
+    return sorted(tuple(sorted(map(tuple, t.tolist()))) for t in m.vertices[m.faces])
+
+
 def test_load_real_scene_flattened():
+    """The shared Cornell box: faces by relative indices after each object's vertices,
+    which trimesh counts back from the file's last vertex; until stop 27 it loaded as
+    36 faces over 40 vertices, 6 distinct triangles (bvhcl.mesh_file rewrites them)."""
     path = real_mesh_path("cornell_box")
     if path is None:
         pytest.skip("shared meshes missing")
     m = bvhcl.Mesh.load(path)
     assert m.n_faces == 36
+    assert loaded_triangles(m) == obj_reference(pathlib.Path(path).read_text())
 
 
 @pytest.mark.parametrize("vertices, faces, match", [
@@ -218,6 +245,14 @@ def test_malformed_obj_is_refused_with_its_line(tmp_path, text, match):
     ("# c\r\n" + VERTS.replace("\n", "\r\n") + "f 1 2 3\r\n", [[0, 1, 2]]),
     ("v 0 0 0 1\nv 1 0 0 1 0 0\nv 0 1 0\nf 1 2 3\n", [[0, 1, 2]]),   # w, colours
     (VERTS + "f 1 2 3\nf 2 3 4", [[0, 1, 2], [1, 2, 3]]),     # no final newline
+    (VERTS + "f 1 \\\n2 3\nf 2/1 3/1 \\\r\n4/1\n", [[0, 1, 2], [1, 2, 3]]),  # continued
+    ("v 0 0 0\nv 1\x0c0 0\nv 0 1\x0b0\nf 1 2 3\n", [[0, 1, 2]]),   # form feed, vtab
+    # what trimesh skipped silently, rewritten for it: an indented or tabbed statement,
+    # a byte-order mark, relative indices after later vertices
+    ("v 0 0 0\n  v 1 0 0\nv\t0 1 0\nv 0 0 1\n\tf 1 2 3\nf\t2 3 4\n", [[0, 1, 2], [1, 2, 3]]),
+    ("\ufeff" + VERTS + "f 1 2 3\n", [[0, 1, 2]]),
+    ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf -3 -2 -1\nv 0 0 1\nf -3 -2 -1\nf 1 -3 -1\n",
+     [[0, 1, 2], [1, 2, 3], [0, 1, 3]]),
 ])
 def test_well_formed_obj_variants_load(tmp_path, text, faces):
     p = tmp_path / "ok.obj"
@@ -236,8 +271,8 @@ def test_text_ply_and_stl_cut_short_are_refused(tmp_path):
     ply = trimesh.exchange.ply.export_ply(tm, encoding="ascii")
     stl = trimesh.exchange.stl.export_stl_ascii(tm).encode()
     for name, data, whole, match in (
-            ("a.ply", ply, len(tm.faces), r"declares 320 face elements, \d+ were read"),
-            ("b.ply", ply, len(tm.faces), r"declares 162 vertex elements, \d+ were read"),
+            ("a.ply", ply, len(tm.faces), r"declares 320 faces, 317 triangles were read"),
+            ("b.ply", ply, len(tm.faces), r"declares 320 faces, 0 triangles were read"),
             ("c.stl", stl, len(tm.faces), r"text STL without its closing 'endsolid'")):
         p = tmp_path / name
         p.write_bytes(data)
@@ -248,8 +283,27 @@ def test_text_ply_and_stl_cut_short_are_refused(tmp_path):
         p.write_bytes(data[:cut])
         with pytest.raises(ValueError, match=match):
             bvhcl.Mesh.load(p)
+    # complete text STLs as other writers end them: upper case, NULs, a long blank tail
+    for tail in (b"ENDSOLID x\n", b"endsolid x\n\x00\x00\x1a", b"endsolid\n" + b" \n" * 40000):
+        p.write_bytes(stl[:stl.rindex(b"endsolid")] + tail)
+        assert bvhcl.Mesh.load(p).n_faces == len(tm.faces)
+    # a text PLY without faces (a point cloud) is an empty mesh, as before
+    cloud = trimesh.exchange.ply.export_ply(trimesh.PointCloud(tm.vertices), encoding="ascii")
+    p = tmp_path / "cloud.ply"
+    p.write_bytes(cloud)
+    with pytest.warns(UserWarning, match="no triangles read"):
+        assert bvhcl.Mesh.load(p).n_faces == 0
     # a binary STL whose 80-byte header starts with "solid" is not taken for text
     binary = trimesh.exchange.stl.export_stl(tm)
     p = tmp_path / "d.stl"
     p.write_bytes(b"solid" + binary[5:])
     assert bvhcl.Mesh.load(p).n_faces == len(tm.faces)
+
+
+@pytest.mark.skipif(not pathlib.Path("/proc/self/mem").exists(), reason="needs /proc")
+def test_unreadable_mesh_file_is_a_value_error(tmp_path):
+    """Reading an OBJ for its checks raised a bare OSError (here EIO from /proc/self/mem)."""
+    p = tmp_path / "x.obj"
+    p.symlink_to("/proc/self/mem")
+    with pytest.raises(ValueError, match="x.obj' could not be read .*OSError"):
+        bvhcl.Mesh.load(p)
