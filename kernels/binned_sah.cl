@@ -37,9 +37,6 @@
 #ifndef EXACT_MAX
 #define EXACT_MAX 1024 /* nodes this small may get the exact split (binned_sah.py) */
 #endif
-#ifndef EXACT_BUDGET
-#define EXACT_BUDGET 3 /* exact splits per subtree: at most this many times its primitives */
-#endif
 
 /* Zero (skipped) for an axis without extent or one too thin to divide. Where the
  * extent overflows (a scene from -3e38 to 3e38: inf, which skipped the axis; such a
@@ -392,7 +389,7 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
                         global uint *prim_order, uint leaf_size, uint max_leaf_size,
                         float trav_cost, float isect_cost, uint depth_guard,
                         global const Box *root, float exact_frac, float exact_density,
-                        float area_scale, global uint *n_desc)
+                        uint exact_budget, float area_scale, global uint *n_desc)
 {
     uint w = get_global_id(0);
     if (w >= ns) return;
@@ -415,7 +412,8 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
     float root_area = scaled_area(root->lo, root->hi, area_scale);
     float exact_area = exact_frac * root_area;
     float per_prim = exact_density * root_area;   /* exact_density = beta / n */
-    stack[0].budget = exact_area > 0.0f && exact_area < INFINITY ? EXACT_BUDGET * (re - rb) : 0u;
+    /* exact_budget: exact splits per subtree, at most this many times its primitives */
+    stack[0].budget = exact_area > 0.0f && exact_area < INFINITY ? exact_budget * (re - rb) : 0u;
     while (sp) {
         Entry en = stack[--sp];
         uint b = en.begin, e = en.end, m = e - b;
@@ -459,7 +457,7 @@ kernel void build_small(uint ns, global const uint *sm_node, global const uint *
         }
         /* Few primitives spread over a large area: the split decides much of the tree's
          * cost and the exact one is cheap (builders/binned_sah.py EXACT_AREA,
-         * EXACT_DENSITY, EXACT_BUDGET). */
+         * EXACT_DENSITY, EXACT_BUDGET, EXACT_SCENE). */
         uchar left[EXACT_MAX];
         uint budget = en.budget;
         int exact = axis != AXIS_MEDIAN && m <= EXACT_MAX && parent_area >= exact_area &&

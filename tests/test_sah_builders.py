@@ -111,6 +111,21 @@ def test_exact_split_is_sweeps(monkeypatch, scene, bins):
     assert bvhcl.build(mesh, method="binned_sah", bins=bins).stats()["sah"] > sweep * (1 + 1e-4)
 
 
+def test_small_scenes_get_the_sweeps_tree():
+    """Scenes of at most EXACT_SCENE primitives split every node exactly: the shared
+    Cornell box (36 triangles, walls across the scene) was 1.155x sweep SAH's cost."""
+    meshes = [scenes.random_soup(binned_sah.EXACT_SCENE, seed=5), scenes.icosphere(1)]
+    path = real_mesh_path("cornell_box")
+    if path is not None:
+        meshes.append(bvhcl.Mesh.load(path))
+    for mesh in meshes:
+        assert mesh.n_faces <= binned_sah.EXACT_SCENE
+        binned = bvhcl.build(mesh, method="binned_sah")
+        binned.validate()
+        sweep = bvhcl.build(mesh, method="sweep_sah").stats()["sah"]
+        assert binned.stats()["sah"] == pytest.approx(sweep, rel=1e-6)
+
+
 @pytest.mark.parametrize("scale", [1e18, 1e19, 1e20, 1e30])
 def test_exact_split_never_worse_at_huge_scales(monkeypatch, scale):
     # areas overflow float32: the exact split must fall back to the bins' choice (its

@@ -63,6 +63,7 @@ EXACT_MAX = 1024   # nodes of at most this many primitives may get the exact spl
 EXACT_AREA = 0.01  # ... when their box has at least this share of the root's area
 EXACT_DENSITY = 16.0  # ... and at least 16x the area per primitive of the whole scene
 EXACT_BUDGET = 3   # ... within a budget of 3x each subtree's primitives (above)
+EXACT_SCENE = 256  # scenes of at most this many primitives split every node exactly
 SMALL_MIN, SMALL_MAX = EXACT_MAX, 16384  # small-subtree threshold range (see _small_max)
 SMALL_DIV = 32     # n / SMALL_DIV: leaves >= ~32 subtrees to balance over the cores
 MAX_BINS = 128
@@ -71,6 +72,20 @@ LOOKAHEAD = 1      # large-node levels enqueued before the host knows they have 
 # levels of the large-node phase: DEPTH_GUARD binned ones, then median splits, which
 # halve (n < 2^30), and the LOOKAHEAD ones enqueued after the last
 MAX_LARGE_LEVELS = DEPTH_GUARD + 32 + LOOKAHEAD
+
+
+def _exact_rule(n: int) -> tuple:
+    """build_small's (exact_frac, exact_density, exact_budget). A scene of at most
+    EXACT_SCENE primitives has every node split exactly, so binned SAH's tree is the
+    sweep's: the Cornell box's 36 triangles had 1.155x sweep SAH's cost, as its root,
+    like every root, fails the density rule. Interleaved builds: Cornell box 1.24 ->
+    1.25 ms, a 256-triangle soup 1.19 -> 1.44 ms (1000 triangles: 1.47 -> 2.37 ms, for
+    SAH 1.008 -> 1.000: not taken); the rule with its budget but without the density
+    condition fixed the Cornell box too, but left a 256-triangle soup at 1.011 (0.991
+    before: top-down SAH is greedy)."""
+    if n <= EXACT_SCENE:
+        return 1e-30, 0.0, 1 << 16
+    return EXACT_AREA, float(EXACT_DENSITY / n), EXACT_BUDGET
 
 
 def _small_max(n: int) -> int:
@@ -86,7 +101,7 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
     dev, n = geom.dev, geom.n
     if n >= MAX_PRIMS:
         raise ValueError(f"mesh: binned_sah supports fewer than {MAX_PRIMS} triangles, got {n}")
-    ks = dev.kernels("binned_sah.cl", BINS=bins, EXACT_MAX=EXACT_MAX, EXACT_BUDGET=EXACT_BUDGET)
+    ks = dev.kernels("binned_sah.cl", BINS=bins, EXACT_MAX=EXACT_MAX)
     ct, ci = cost.device_costs
     small_max = max(_small_max(n), policy.max_leaf_size + 1)
 
@@ -174,7 +189,7 @@ def build_binned_sah(geom, policy, cost, timer, bins=32):
     slots = dev.empty(16 * n)          # the subtrees' nodes (< 2 per primitive) until placed
     dev.run(ks["build_small"], n_small, n_small, *sm_bufs[:3], sm_cb, sm_bufs[3], rec[0], rec[1],
             slots, prim_order, policy.leaf_size, policy.max_leaf_size, ct, ci, DEPTH_GUARD, root_box,
-            EXACT_AREA, float(EXACT_DENSITY / n), float(geom.area_scale), n_desc,
+            *_exact_rule(n), float(geom.area_scale), n_desc,
             local=1, timer=timer, stage="small")
     desc_first = dev.empty(4 * n_small)
     n_raw = next_node + exclusive_scan(dev, n_desc, n_small, out=desc_first, timer=timer,
