@@ -80,7 +80,7 @@ class Mesh:
             raise ValueError(f"mesh file {str(path)!r} could not be read ({why})") from None
         n_vertices, n_faces = (0 if getattr(tm, k, None) is None else len(getattr(tm, k))
                                for k in ("vertices", "faces"))
-        mesh_file.check_after(path, n_vertices, n_faces)
+        mesh_file.check_after(path, n_faces)
         if n_faces == 0:
             size = path.stat().st_size
             if size:

@@ -58,8 +58,8 @@ def source(path: pathlib.Path):
     return str(path)
 
 
-def check_after(path: pathlib.Path, n_vertices: int, n_faces: int) -> None:
-    """Checks against what trimesh read."""
+def check_after(path: pathlib.Path, n_faces: int) -> None:
+    """Checks the count of triangles trimesh read against the file's own (ASCII PLY)."""
     if path.suffix.lower() == ".ply":
         _check_ascii_ply(path, n_faces)
 
