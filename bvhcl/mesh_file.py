@@ -14,14 +14,14 @@ Refused, with the file's line:
   dropped it), a face using vertex index 0 (OBJ counts from 1; wired to another vertex),
   a face mixing corner forms (1/1/1 next to 2//1; made a point), a vertex with fewer
   than 3 coordinates (an error already, but one that named no line).
-- ASCII PLY with fewer faces read than its header declares (cut short: the bunny cut at
-  90% read 54921 of 69451 faces, silently; or faces of under 3 corners, dropped).
+- ASCII PLY with fewer lines after its header than the elements it declares (cut
+  short: the bunny cut at 90% read 54921 of 69451 faces, silently), or fewer triangles
+  read than its faces (faces of under 3 corners, dropped).
 - ASCII STL cut short (no `endsolid`): no triangles at all, with only a warning.
 
 Left: a cut that leaves a well-formed line (inside a number: `f 1 2 145` cut to
-`f 1 2 1`) cannot be told from a real file, OBJ has no counts; an ASCII PLY of quads
-cut short still holds as many triangles as the header's faces where at least half the
-quads are left. Binary PLY and STL declare their sizes and trimesh checks them."""
+`f 1 2 1`) cannot be told from a real file, OBJ has no counts. Binary PLY and STL
+declare their sizes and trimesh checks them."""
 from __future__ import annotations
 
 import io
@@ -223,14 +223,25 @@ def _check_ascii_stl(path):
 def _check_ascii_ply(path, n_faces: int):
     with open(path, "rb") as f:
         head = f.read(1 << 16)
-    end = head.find(b"end_header")
-    if not head.startswith(b"ply") or end < 0 or b"format ascii" not in head[:end]:
-        return
-    declared = {m.group(1): int(m.group(2)) for m in _PLY_ELEMENT.finditer(head[:end])}
+        end = head.find(b"end_header")
+        if not head.startswith(b"ply") or end < 0 or b"format ascii" not in head[:end]:
+            return
+        declared = [(m.group(1).decode("ascii"), int(m.group(2)))
+                    for m in _PLY_ELEMENT.finditer(head[:end])]
+        # trimesh reads one element a line, the lines as str.splitlines() cuts them
+        # after the header's last line: a file cut short holds fewer (a quad mesh cut
+        # with half its quads left still read as many triangles as its header's faces)
+        f.seek(head.find(b"\n", end) + 1 if b"\n" in head[end:] else len(head))
+        lines = len(f.read().decode("utf-8", "replace").splitlines())
+    want = sum(count for _, count in declared)
+    if lines < want:
+        listed = ", ".join(f"{count} {name}" for name, count in declared)
+        raise ValueError(f"mesh file {str(path)!r}: its header declares {listed} "
+                         f"({want} lines), {lines} lines follow it (the file is cut short)")
     # trimesh cuts polygons into triangles, so a complete file never reads fewer (and a
     # file without faces, a point cloud, reads no vertices either: not checked)
-    want = declared.get(b"face", 0)
-    if n_faces < want:
-        raise ValueError(f"mesh file {str(path)!r}: its header declares {want} faces, "
-                         f"{n_faces} triangles were read (the file may be cut short, or "
-                         f"have faces of fewer than 3 corners)")
+    faces = dict(declared).get("face", 0)
+    if n_faces < faces:
+        raise ValueError(f"mesh file {str(path)!r}: its header declares {faces} faces, "
+                         f"{n_faces} triangles were read (the file may be cut short inside a "
+                         f"line, or have faces of fewer than 3 corners)")

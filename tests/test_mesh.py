@@ -265,21 +265,34 @@ def test_well_formed_obj_variants_load(tmp_path, text, faces):
 
 def test_text_ply_and_stl_cut_short_are_refused(tmp_path):
     """trimesh read a text PLY up to the cut (the bunny cut at 90%: 54921 of 69451
-    faces) and a text STL cut short as no triangles, with only a warning."""
+    faces; a quad mesh cut with half its quads left read all its triangles) and a text
+    STL cut short as no triangles, with only a warning."""
     import trimesh
     tm = trimesh.creation.icosphere(2)
     ply = trimesh.exchange.ply.export_ply(tm, encoding="ascii")
     stl = trimesh.exchange.stl.export_stl_ascii(tm).encode()
-    for name, data, whole, match in (
-            ("a.ply", ply, len(tm.faces), r"declares 320 faces, 317 triangles were read"),
-            ("b.ply", ply, len(tm.faces), r"declares 320 faces, 0 triangles were read"),
-            ("c.stl", stl, len(tm.faces), r"text STL without its closing 'endsolid'")):
+    # a cube of quads, 6 faces read as 12 triangles
+    quads = (b"ply\nformat ascii 1.0\nelement vertex 8\nproperty float x\nproperty float y\n"
+             b"property float z\nelement face 6\nproperty list uchar int vertex_indices\n"
+             b"end_header\n" + b"".join(b"%d %d %d\n" % (i & 1, i >> 1 & 1, i >> 2)
+                                        for i in range(8)) +
+             b"4 0 1 3 2\n4 4 6 7 5\n4 0 4 5 1\n4 2 3 7 6\n4 0 2 6 4\n4 1 5 7 3\n")
+    lines = r"declares 162 vertex, 320 face \(482 lines\), (\d+) lines follow it"
+    for name, data, whole, cut, match in (
+            ("a.ply", ply, len(tm.faces), len(ply) - 40, lines),
+            # cut after a whole line of vertices (inside a line trimesh errs itself)
+            ("b.ply", ply, len(tm.faces), ply.index(b"\n", ply.index(b"end_header") + 400) + 1,
+             lines),
+            # inside the last face line, after its second corner
+            ("c.ply", ply, len(tm.faces), len(ply) - 4,
+             r"declares 320 faces, 319 triangles were read \(the file may be cut short"),
+            ("d.ply", quads, 12, len(quads) - 30,
+             r"declares 8 vertex, 6 face \(14 lines\), 11 lines follow it"),
+            ("e.stl", stl, len(tm.faces), len(stl) - 40,
+             r"text STL without its closing 'endsolid'")):
         p = tmp_path / name
         p.write_bytes(data)
         assert bvhcl.Mesh.load(p).n_faces == whole
-        # b.ply: cut after a whole line of vertices (inside a line trimesh errs itself)
-        cut = len(data) - 40 if name != "b.ply" else \
-            data.index(b"\n", data.index(b"end_header") + 400) + 1
         p.write_bytes(data[:cut])
         with pytest.raises(ValueError, match=match):
             bvhcl.Mesh.load(p)
